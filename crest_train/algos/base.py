@@ -1,0 +1,80 @@
+"""The shared stage base: collect labelled data from CREST resets, aggregate, fine-tune.
+
+Subclasses write only ``collect``; aggregation with the expert demos and LeRobot fine-tuning are
+shared, so every algo spends its gradient budget the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from crest_train.audit.candidates import Candidate
+from crest_train.envs.base import SimEnv
+
+
+@dataclass
+class StageContext:
+    """What a stage may use.
+
+    Attributes:
+        policy: the current policy (a ``LeRobotPolicy``), fine-tuned in place.
+        resets: verified states of the TRAIN split (never the audit split).
+        make_env: builds a fresh env of the task.
+        expert: closed-loop labeller with ``reset()`` and ``action(env) -> (7,)``.
+        demo_data: the BC dataset of the train demos (obs keys, ``action``, indices).
+        seed: root seed of the stage's random draws.
+        progress: show progress bars.
+    """
+
+    policy: object
+    resets: Sequence[Candidate]
+    make_env: Callable[[], SimEnv]
+    expert: object
+    demo_data: dict[str, np.ndarray]
+    seed: int
+    progress: bool = True
+
+
+@dataclass
+class StageResult:
+    """The stage's new policy and its budget (``env_steps``, ``expert_labels``, ``grad_steps``)."""
+
+    policy: object
+    budget: dict[str, int] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+class Stage:
+    """Base of every training intervention."""
+
+    name = "stage"
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    def collect(self, ctx: StageContext) -> tuple[dict[str, np.ndarray], dict]:
+        """New labelled data (BC dataset format) and its budget counts."""
+        raise NotImplementedError
+
+    def train(self, ctx: StageContext) -> StageResult:
+        """Collect, aggregate with the demos, fine-tune; returns the new policy and budget."""
+        from crest_train.datasets.generate import concat_bc
+        from crest_train.policies.bc import train_bc
+
+        new, budget = self.collect(ctx)
+        data = concat_bc(ctx.demo_data, new) if new["action"].size else ctx.demo_data
+        losses = train_bc(
+            ctx.policy,
+            data,
+            steps=self.cfg.finetune_steps,
+            batch_size=self.cfg.batch_size,
+            seed=ctx.seed,
+            lr=self.cfg.lr,
+            progress=ctx.progress,
+        )
+        budget = {**budget, "grad_steps": self.cfg.finetune_steps}
+        info = {"new_samples": int(new["action"].shape[0]), "final_loss": float(losses[-1])}
+        return StageResult(ctx.policy, budget, info)

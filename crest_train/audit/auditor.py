@@ -1,0 +1,120 @@
+"""Steps 4-5 of CREST: clean and perturbed rollouts from the verified set, as rows.
+
+The official-start anchor runs beside them.
+
+The noise for (state, seed index) is drawn from ``stable_seed(base_seed, state_id, seed_index)``
+and scaled by sigma, so all sigmas, stages and policies see the same perturbation directions:
+every comparison is paired.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from crest_train.audit.candidates import Candidate
+from crest_train.audit.rollout import Job, run_jobs
+from crest_train.audit.rows import RowWriter, row_key
+from crest_train.audit.seeds import stable_seed
+from crest_train.envs.base import SimEnv, SimState
+from crest_train.policies.base import Policy
+
+
+@dataclass(frozen=True)
+class AuditPlan:
+    """What one audit runs: the matched verified set, the grid and the horizon rule.
+
+    Attributes:
+        states: the matched verified subset (fixed before any policy runs).
+        family: perturbation family name.
+        sigmas: perturbed grid (the clean point 0 is always added).
+        n_seeds: noise seeds per perturbed sigma.
+        buffer_steps: horizon = expert's remaining steps + this buffer.
+        base_seed: root of every noise seed.
+        subset_hash: hash of the matched subset's ids, written in every row.
+        split: which demos the states come from (``audit``).
+    """
+
+    states: Sequence[Candidate]
+    family: str
+    sigmas: Sequence[float]
+    n_seeds: int
+    buffer_steps: int
+    base_seed: int
+    subset_hash: str
+    split: str = "audit"
+
+
+def audit_jobs(plan: AuditPlan, stage: str, policy_id: str) -> list[Job]:
+    """The clean job (sigma 0, seed index 0) and n_seeds jobs per sigma, for every state."""
+    jobs = []
+    grid = [(0.0, 0)] + [(float(s), i) for s in plan.sigmas for i in range(plan.n_seeds)]
+    for c in plan.states:
+        for sigma, seed_index in grid:
+            key = {
+                "stage": stage,
+                "kind": "crest",
+                "split": plan.split,
+                "state_id": c.state_id,
+                "family": plan.family,
+                "sigma": sigma,
+                "seed_index": seed_index,
+                "policy_id": policy_id,
+            }
+            meta = {
+                "task": c.task,
+                "demo": c.demo,
+                "phase": c.phase,
+                "subset_hash": plan.subset_hash,
+                "rollout_seed": 0,
+            }
+            seed = stable_seed(plan.base_seed, c.state_id, seed_index)
+            horizon = c.remaining + plan.buffer_steps
+            jobs.append(Job(key, c.state, plan.family, sigma, seed, horizon, meta))
+    return jobs
+
+
+def official_start_jobs(
+    starts: Sequence[tuple[int, SimState]], task: str, horizon: int, stage: str, policy_id: str
+) -> list[Job]:
+    """Unperturbed rollouts from the task's own seeded starts (the benchmark anchor)."""
+    jobs = []
+    for seed, state in starts:
+        key = {
+            "stage": stage,
+            "kind": "official_start",
+            "split": "heldout_seeds",
+            "state_id": f"{task}/start/seed{seed}",
+            "family": "none",
+            "sigma": 0.0,
+            "seed_index": 0,
+            "policy_id": policy_id,
+        }
+        meta = {"task": task, "demo": "", "phase": 0.0, "subset_hash": "", "rollout_seed": seed}
+        jobs.append(Job(key, state, "none", 0.0, 0, horizon, meta))
+    return jobs
+
+
+def run_and_record(
+    envs: Sequence[SimEnv],
+    policy: Policy,
+    jobs: Sequence[Job],
+    writer: RowWriter,
+    common: dict,
+    desc: str,
+    progress: bool = True,
+) -> int:
+    """Run the jobs not yet in ``writer`` and append their rows (+ ``common`` fields).
+
+    Returns:
+        Number of rows written now (0 when everything was already there: a resume).
+    """
+    todo = [j for j in jobs if not writer.has(row_key(j.key))]
+    written = 0
+    batch: list[dict] = []
+    for out in run_jobs(envs, policy, todo, desc=desc, progress=progress):
+        batch.append({**out, **common})
+        if len(batch) >= len(envs):
+            written += writer.append(batch)
+            batch = []
+    return written + writer.append(batch)

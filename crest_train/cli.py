@@ -1,0 +1,47 @@
+"""Glue between Hydra and the app: validate, set up logging, run, print where results are."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+
+def validated(cfg: DictConfig):
+    """The composed config as typed objects; a bad value exits with a one-line error."""
+    from crest_train.config import to_config
+
+    try:
+        return to_config(cfg)
+    except ValueError as exc:
+        msg = str(exc).splitlines()[0]
+        print(f"crest_train: {msg}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def run_from_hydra(cfg: DictConfig, command: str) -> float | None:
+    """Run the configured experiment in Hydra's run directory."""
+    from hydra.core.hydra_config import HydraConfig
+
+    obj = validated(cfg)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    os.environ.setdefault("WANDB_DIR", str(run_dir))
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    from crest_train.app import Runner
+    from crest_train.logging_wandb import start_wandb
+
+    wb = start_wandb(obj, run_dir)
+    metrics = Runner(obj, run_dir, command).run()
+    if wb is not None:
+        for i, s in enumerate(metrics["stages"]):
+            m = metrics["per_stage"][s]
+            wb.log({"stage": i, "auc": m.get("auc"), "r0": m["r_sigma"]["0"]["rate"]}, step=i)
+        wb.finish()
+    last = metrics["per_stage"][metrics["stages"][-1]]
+    print(f"report: {run_dir / 'report.md'}")
+    return last.get("auc")

@@ -1,0 +1,226 @@
+"""Typed Hydra configs: one dataclass per group, registered in the ConfigStore.
+
+Values are checked in ``__post_init__``, which runs when the composed config is turned into
+objects (``OmegaConf.to_object``) before anything else: a bad value fails at composition with
+the field's name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hydra.core.config_store import ConfigStore
+
+
+def _check(cond: bool, field_name: str, msg: str) -> None:
+    if not cond:
+        raise ValueError(f"config error: {field_name}: {msg}")
+
+
+def _check_name(group: str, name: str, known: list[str]) -> None:
+    _check(name in known, f"{group}", f"unknown {group} '{name}'; known: {', '.join(known)}")
+
+
+@dataclass
+class TaskConfig:
+    """The simulator task; ``horizon`` 0 means the task's default (control steps)."""
+
+    name: str = "lift"
+    horizon: int = 0
+
+    def __post_init__(self) -> None:
+        from crest_train.envs import known_tasks
+
+        _check_name("task", self.name, known_tasks())
+        _check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
+
+
+@dataclass
+class DemoConfig:
+    """Scripted-expert demos: ``n_train`` for training, ``n_audit`` held out for the audit."""
+
+    n_train: int = 40
+    n_audit: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.n_train >= 1, "demos.n_train", f"must be >= 1, got {self.n_train}")
+        _check(self.n_audit >= 1, "demos.n_audit", f"must be >= 1, got {self.n_audit}")
+
+
+@dataclass
+class PolicyConfig:
+    """The policy: a LeRobot type built offline and trained by BC on the train demos."""
+
+    type: str = "crest_mlp"
+    bc_steps: int = 3000
+    batch_size: int = 256
+    lr: float | None = None
+    overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from crest_train.policies import trainable_policies
+
+        _check_name("policy", self.type, trainable_policies())
+        _check(self.bc_steps >= 1, "policy.bc_steps", f"must be >= 1, got {self.bc_steps}")
+        _check(self.batch_size >= 1, "policy.batch_size", f"must be >= 1, got {self.batch_size}")
+
+
+@dataclass
+class AuditConfig:
+    """The thin CREST audit (sigma in the family's unit: rad for robot_joint)."""
+
+    phases: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
+    family: str = "robot_joint"
+    sigmas: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1])
+    n_seeds: int = 2
+    buffer_steps: int = 40
+    zero_steps: int = 10
+    official_starts: int = 50
+    official_seed: int = 100_000
+    auc_upper: float = 0.03
+    clean_tol: float = 0.02
+    n_envs: int = 8
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        from crest_train.audit.perturbations import known_perturbations
+
+        _check_name("audit.family", self.family, known_perturbations())
+        _check(bool(self.phases), "audit.phases", "must not be empty")
+        _check(
+            all(0 <= p < 1 for p in self.phases),
+            "audit.phases",
+            f"need 0 <= tau < 1, got {list(self.phases)}",
+        )
+        _check(
+            all(s > 0 for s in self.sigmas),
+            "audit.sigmas",
+            f"must be > 0 (0 is always added), got {list(self.sigmas)}",
+        )
+        _check(
+            any(abs(s - self.auc_upper) < 1e-12 for s in self.sigmas),
+            "audit.sigmas",
+            f"must contain audit.auc_upper={self.auc_upper} for the AUC, got {list(self.sigmas)}",
+        )
+        _check(self.n_seeds >= 1, "audit.n_seeds", f"must be >= 1, got {self.n_seeds}")
+        _check(
+            self.buffer_steps >= 0, "audit.buffer_steps", f"must be >= 0, got {self.buffer_steps}"
+        )
+        _check(
+            self.official_starts >= 0,
+            "audit.official_starts",
+            f"must be >= 0, got {self.official_starts}",
+        )
+        _check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
+        _check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
+
+
+@dataclass
+class AlgoConfig:
+    """A training stage; fields not used by an algo are ignored by it."""
+
+    name: str = "dart"
+    n_episodes: int = 200
+    reset_family: str = "robot_joint"
+    reset_sigmas: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.03, 0.1])
+    action_noise: float = 0.1
+    buffer_steps: int = 40
+    finetune_steps: int = 2000
+    batch_size: int = 256
+    lr: float | None = None
+
+    def __post_init__(self) -> None:
+        from crest_train.algos import known_algos
+        from crest_train.audit.perturbations import known_perturbations
+
+        _check_name("algo", self.name, known_algos())
+        _check_name("algo.reset_family", self.reset_family, known_perturbations())
+        _check(self.n_episodes >= 1, "algo.n_episodes", f"must be >= 1, got {self.n_episodes}")
+        _check(
+            bool(self.reset_sigmas) and all(s >= 0 for s in self.reset_sigmas),
+            "algo.reset_sigmas",
+            f"must be non-empty and >= 0, got {list(self.reset_sigmas)}",
+        )
+        _check(
+            self.action_noise >= 0, "algo.action_noise", f"must be >= 0, got {self.action_noise}"
+        )
+        _check(
+            self.finetune_steps >= 1,
+            "algo.finetune_steps",
+            f"must be >= 1, got {self.finetune_steps}",
+        )
+
+
+@dataclass
+class WandbConfig:
+    """Weights & Biases logging: ``offline`` (default, files in the run dir) or ``disabled``."""
+
+    mode: str = "offline"
+    project: str = "crest_train"
+
+    def __post_init__(self) -> None:
+        _check(
+            self.mode in ("offline", "online", "disabled"),
+            "wandb.mode",
+            f"must be offline, online or disabled, got '{self.mode}'",
+        )
+
+
+@dataclass
+class Config:
+    """The whole run: demos -> BC policy -> audit -> ``stages`` x (algo stage -> re-audit)."""
+
+    task: TaskConfig = field(default_factory=TaskConfig)
+    demos: DemoConfig = field(default_factory=DemoConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    audit: AuditConfig = field(default_factory=AuditConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    wandb: WandbConfig = field(default_factory=WandbConfig)
+    stages: int = 1
+    seed: int = 0
+    progress: bool = True
+    name: str = "run"
+
+    def __post_init__(self) -> None:
+        _check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+
+
+def register_configs() -> None:
+    """Store the schema so YAML files in conf/ are validated against it."""
+    cs = ConfigStore.instance()
+    cs.store(name="crest_schema", node=Config)
+    for group, node in (
+        ("task", TaskConfig),
+        ("policy", PolicyConfig),
+        ("audit", AuditConfig),
+        ("algo", AlgoConfig),
+    ):
+        cs.store(group=group, name=f"{group}_schema", node=node)
+
+
+def _unknown_fields(node, cls, prefix: str) -> None:
+    """Raise on keys that the dataclass ``cls`` does not declare (OmegaConf drops them)."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in node:
+        path = f"{prefix}{key}"
+        _check(key in names, path, f"unknown field; known: {', '.join(sorted(names))}")
+        sub = hints[key]
+        if dataclasses.is_dataclass(sub):
+            _unknown_fields(node[key], sub, f"{path}.")
+
+
+def to_config(cfg) -> Config:
+    """The composed DictConfig as a validated :class:`Config` (runs every ``__post_init__``).
+
+    Raises:
+        ValueError: ``config error: <field>: <why>`` for an unknown field or a bad value.
+    """
+    from omegaconf import OmegaConf
+
+    _unknown_fields(cfg, Config, "")
+    return OmegaConf.to_object(cfg)

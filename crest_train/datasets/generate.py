@@ -1,0 +1,122 @@
+"""Scripted-expert demo generation (deterministic for a seed)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from crest_train.datasets.robomimic_hdf5 import Demo
+from crest_train.envs.base import SimEnv
+
+
+def record_expert_demo(
+    env: SimEnv,
+    expert,
+    seed: int,
+    name: str,
+    max_steps: int | None = None,
+    hold_steps: int = 0,
+) -> Demo | None:
+    """Roll the expert from ``env.reset(seed)`` until success (+ ``hold_steps``).
+
+    Returns:
+        The demo, or None when the expert did not succeed within ``max_steps`` (the env's
+        horizon by default); failed attempts are never written as demos.
+    """
+    obs = env.reset(seed=seed)
+    expert.reset()
+    init = env.snapshot()
+    states, actions, obs_seq = [], [], {k: [] for k in obs}
+    max_steps = max_steps or env.horizon
+    success_at = -1
+    for t in range(max_steps):
+        states.append(env.flat_state())
+        for k, v in obs.items():
+            obs_seq[k].append(v)
+        action = np.asarray(expert.action(env), dtype=np.float64)
+        actions.append(action)
+        obs = env.step(action)
+        if success_at < 0 and env.success():
+            success_at = t
+        if success_at >= 0 and t >= success_at + hold_steps:
+            break
+    if success_at < 0:
+        return None
+    n = len(actions)
+    rewards = np.zeros(n)
+    rewards[success_at:] = 1.0
+    dones = np.zeros(n, dtype=np.int64)
+    dones[-1] = 1
+    return Demo(
+        name=name,
+        states=np.stack(states),
+        actions=np.stack(actions),
+        obs={k: np.stack(v).astype(np.float32) for k, v in obs_seq.items()},
+        model_file=init.model_xml,
+        rewards=rewards,
+        dones=dones,
+        init_snapshot=init,
+        attrs={"seed": seed},
+    )
+
+
+def generate_demos(
+    make_env: Callable[[], SimEnv],
+    expert,
+    n: int,
+    seed: int,
+    max_attempts_factor: int = 3,
+    progress: bool = True,
+) -> list[Demo]:
+    """Record ``n`` successful expert demos from seeds ``seed, seed + 1, ...``.
+
+    Seeds whose episode fails are skipped (their count is in each demo's ``seed`` gaps).
+    """
+    env = make_env()
+    demos: list[Demo] = []
+    s = seed
+    bar = tqdm(total=n, desc="demos", disable=not progress)
+    while len(demos) < n:
+        if s - seed >= n * max_attempts_factor:
+            raise RuntimeError(f"expert succeeded on only {len(demos)}/{s - seed} seeds")
+        demo = record_expert_demo(env, expert, s, f"demo_{len(demos)}")
+        if demo is not None:
+            demos.append(demo)
+            bar.update(1)
+        s += 1
+    bar.close()
+    env.close()
+    return demos
+
+
+def bc_arrays(demos: list[Demo], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Concatenate demos into a BC dataset.
+
+    Keys: obs keys (N, D) float32, ``action`` (N, 7) float32, ``episode_index`` and
+    ``frame_index`` (N,) int64.
+    """
+    out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    out.update(action=[], episode_index=[], frame_index=[])
+    for i, d in enumerate(demos):
+        for k in keys:
+            out[k].append(d.obs[k].astype(np.float32))
+        out["action"].append(d.actions.astype(np.float32))
+        out["episode_index"].append(np.full(d.length, i, dtype=np.int64))
+        out["frame_index"].append(np.arange(d.length, dtype=np.int64))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def concat_bc(*parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Concatenate BC datasets, renumbering ``episode_index`` so episodes stay distinct."""
+    out: dict[str, list[np.ndarray]] = {k: [] for k in parts[0]}
+    offset = 0
+    for part in parts:
+        if set(part) != set(out):
+            raise ValueError(f"BC datasets have different keys: {sorted(part)} vs {sorted(out)}")
+        for k, v in part.items():
+            out[k].append(v + offset if k == "episode_index" else v)
+        if part["episode_index"].size:
+            offset += int(part["episode_index"].max()) + 1
+    return {k: np.concatenate(v) for k, v in out.items()}

@@ -1,0 +1,471 @@
+"""robosuite 1.4 backend of the SimEnv protocol (Panda, OSC_POSE as LIBERO configures it).
+
+Exact restore: robosuite keeps state outside MuJoCo's ``qpos``/``qvel``. A snapshot therefore
+holds MuJoCo's full integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, ctrl,
+applied forces, warm-start accelerations), the pre-compile model XML (Lift samples the cube size
+when the model is built), and the robosuite internals in ``SimState.extras``: the gripper's
+integrated ``current_action``, the OSC controller's goals, nullspace target ``initial_joint``
+and cached kinematics (``new_update`` is False right after a reset, so the first control substep
+uses kinematics cached before the gripper and cube were placed), the robots' ``recent_*``
+buffers and the env's step counters.
+
+Observations: robosuite's ``env.step`` returns observables sampled during the step (stale by
+the last substep's integration). Here ``step`` runs robosuite's own substep loop (forward,
+``_pre_action``, ``mj_step``) without the per-substep observable bookkeeping, then
+``observation()`` runs ``mj_forward`` and reads robosuite's observables with ``force_update``:
+the obs always describes the current state, and ``step(a)`` returns exactly ``observation()``.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+
+from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation, SimState
+from crest_train.envs.tasks import TASK_SPECS, TaskSpec, spec_for_env_name
+from crest_train.envs.threads import limit_blas_threads
+
+ROBOSUITE_ENV_TYPE = 1
+"""robomimic's ``EnvType.ROBOSUITE_TYPE``."""
+
+_FORCED_KWARGS = {
+    "has_renderer": False,
+    "has_offscreen_renderer": False,
+    "use_camera_obs": False,
+    "ignore_done": True,  # horizons are managed by callers
+}
+_FORTRAN_ATTRS = frozenset({"J_pos", "J_ori", "J_full", "mass_matrix"})
+"""Controller caches that robosuite builds Fortran-ordered (by fancy indexing)."""
+
+_CONTROLLER_ATTRS = (
+    "goal_pos",
+    "goal_ori",
+    "initial_joint",
+    "initial_ee_pos",
+    "initial_ee_ori_mat",
+    "relative_ori",
+    "ori_ref",
+    "torques",
+    "kp",
+    "kd",
+    # kinematics cached by Controller.update(); used while new_update is False
+    "ee_pos",
+    "ee_ori_mat",
+    "ee_pos_vel",
+    "ee_ori_vel",
+    "joint_pos",
+    "joint_vel",
+    "J_pos",
+    "J_ori",
+    "J_full",
+    "mass_matrix",
+)
+_BUFFER_NAMES = (
+    "recent_qpos",
+    "recent_actions",
+    "recent_torques",
+    "recent_ee_forcetorques",
+    "recent_ee_pose",
+    "recent_ee_vel",
+    "recent_ee_vel_buffer",
+    "recent_ee_acc",
+)
+_BUFFER_ATTRS = ("last", "current", "buf", "ptr", "_size")
+_INT_ATTRS = {"ptr", "_size"}
+_ENV_COUNTERS = ("timestep", "cur_time", "done")
+_RESET_CACHE_SIZE = 32
+
+
+def default_controller_config() -> dict:
+    """The robosuite default OSC_POSE config (LIBERO's): 7-D delta in [-1, 1], 0.05 m / 0.5 rad."""
+    import robosuite
+
+    return robosuite.load_controller_config(default_controller="OSC_POSE")
+
+
+@contextmanager
+def _numpy_seed(seed: int | None) -> Iterator[None]:
+    """Seed numpy's global RNG (robosuite's only randomness) and restore it afterwards."""
+    if seed is None:
+        yield
+        return
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
+
+
+def _as_f64(value) -> np.ndarray:
+    return np.array(value, dtype=np.float64)
+
+
+class RobosuiteEnv:
+    """One robosuite task behind the SimEnv protocol.
+
+    Args:
+        task: registered task name (``lift``).
+        horizon: episode length in control steps; defaults to the task's.
+        **env_kwargs: extra ``robosuite.make`` keyword arguments (override the defaults; the
+            renderer flags and ``ignore_done`` are always forced off / on).
+    """
+
+    action_dim = 7
+
+    def __init__(self, task: str = "lift", horizon: int | None = None, **env_kwargs):
+        if task not in TASK_SPECS:
+            raise ValueError(f"unknown task {task!r}; known: {', '.join(sorted(TASK_SPECS))}")
+        limit_blas_threads(1)
+        self.spec: TaskSpec = TASK_SPECS[task]
+        self.task = task
+        self.horizon = int(horizon if horizon is not None else self.spec.horizon)
+        self.object_joints = self.spec.object_joints
+        self._kwargs = self._make_kwargs(env_kwargs)
+        self._xml: str = ""
+        self._xml_source: str | None = None
+        self._reset_cache: OrderedDict[int, SimState] = OrderedDict()
+        self.env = self._make_robosuite_env()
+        self._disable_unused_observables()
+
+    # ------------------------------------------------------------------ construction
+    def _make_kwargs(self, env_kwargs: dict) -> dict:
+        kwargs = {
+            "robots": ["Panda"],
+            "controller_configs": default_controller_config(),
+            "control_freq": 20,
+            "reward_shaping": False,
+            "use_object_obs": True,
+            "hard_reset": True,
+            **self.spec.env_kwargs,
+            **env_kwargs,
+            **_FORCED_KWARGS,
+        }
+        kwargs["horizon"] = self.horizon
+        return kwargs
+
+    def _make_robosuite_env(self):
+        import robosuite
+
+        try:
+            env = robosuite.make(self.spec.env_name, **copy.deepcopy(self._kwargs))
+        except TypeError as err:
+            raise TypeError(f"robosuite {self.spec.env_name} rejected env_kwargs: {err}") from err
+        # Called by robosuite with the final XML each time a sim is compiled: record it.
+        env.set_xml_processor(self._record_xml)
+        self._xml = env.model.get_xml()  # what the first compile used (no processor was set)
+        return env
+
+    def _record_xml(self, xml: str) -> str:
+        self._xml = xml
+        return xml
+
+    def _disable_unused_observables(self) -> None:
+        used = set(self.spec.state_keys) | set(self.spec.env_state_keys)
+        for name in list(self.env._observables):
+            if name not in used:
+                self.env.modify_observable(name, "enabled", False)
+
+    @classmethod
+    def from_env_args(cls, env_args: dict, **overrides) -> RobosuiteEnv:
+        """Rebuild an env from robomimic ``env_args`` (``env_name``, ``type``, ``env_kwargs``).
+
+        Args:
+            env_args: robomimic env metadata, e.g. from a dataset's ``data.attrs["env_args"]``.
+            **overrides: keyword arguments that replace recorded ``env_kwargs`` entries.
+
+        Raises:
+            ValueError: not a robosuite env, or a robosuite env with no registered task.
+        """
+        env_type = env_args.get("type", ROBOSUITE_ENV_TYPE)
+        if env_type != ROBOSUITE_ENV_TYPE:
+            raise ValueError(f"env_args type {env_type!r} is not robosuite ({ROBOSUITE_ENV_TYPE})")
+        spec = spec_for_env_name(env_args["env_name"])
+        kwargs = {**dict(env_args.get("env_kwargs", {})), **overrides}
+        kwargs.pop("env_name", None)
+        return cls(spec.name, **kwargs)
+
+    # ------------------------------------------------------------------ handles
+    @property
+    def sim(self):
+        """The current robosuite ``MjSim`` (replaced on every hard reset / rebuild)."""
+        return self.env.sim
+
+    @property
+    def robot(self):
+        """The single robosuite robot (replaced on every hard reset)."""
+        return self.env.robots[0]
+
+    @property
+    def arm_qpos_indices(self) -> np.ndarray:
+        """Indices into ``qpos`` of the 7 Panda arm joints, read from the sim model, int (7,)."""
+        return np.asarray(self.robot._ref_joint_pos_indexes, dtype=np.int64)
+
+    def _mj(self):
+        return self.sim.model._model, self.sim.data._data
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None) -> Observation:
+        """Hard-reset from robosuite's initial-state distribution, seeded through numpy.
+
+        The cube size (sampled at model build), the cube pose and the arm's init noise are all
+        drawn from numpy's global RNG, which is seeded with ``seed`` and then restored. Repeated
+        seeds restore a cached snapshot of the first reset (bitwise identical, no recompile when
+        the XML is unchanged).
+
+        Args:
+            seed: RNG seed; ``None`` draws from numpy's global RNG as it stands.
+        """
+        if seed is not None and seed in self._reset_cache:
+            self._reset_cache.move_to_end(seed)
+            return self.restore(self._reset_cache[seed])
+        with _numpy_seed(seed):
+            self.env.reset()
+        self._xml_source = None
+        obs = self.observation()
+        if seed is not None:
+            self._reset_cache[seed] = self.snapshot()
+            while len(self._reset_cache) > _RESET_CACHE_SIZE:
+                self._reset_cache.popitem(last=False)
+        return obs
+
+    def step(self, action: np.ndarray) -> Observation:
+        """Apply one 20 Hz control step: robosuite's substep loop, then a fresh observation.
+
+        Args:
+            action: (7,) OSC_POSE delta in [-1, 1] (x, y, z, roll, pitch, yaw) + gripper
+                (-1 open, +1 close).
+        """
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
+        env, sim = self.env, self.env.sim
+        env.timestep += 1
+        for substep in range(self._n_substeps()):
+            sim.forward()
+            env._pre_action(action, substep == 0)
+            sim.step()
+        env.cur_time += env.control_timestep
+        env._post_action(action)
+        return self.observation()
+
+    def _n_substeps(self) -> int:
+        return int(self.env.control_timestep / self.env.model_timestep)
+
+    def success(self) -> bool:
+        """The task predicate (robosuite ``_check_success``; lift: cube 4 cm above the table)."""
+        return bool(self.env._check_success())
+
+    def observation(self) -> Observation:
+        """``mj_forward``, then robosuite's observables with ``force_update``, as float32."""
+        self.sim.forward()
+        raw = self.env._get_observations(force_update=True)
+        return {
+            STATE_KEY: np.concatenate([raw[k] for k in self.spec.state_keys]).astype(np.float32),
+            ENV_STATE_KEY: np.concatenate([raw[k] for k in self.spec.env_state_keys]).astype(
+                np.float32
+            ),
+        }
+
+    # ------------------------------------------------------------------ snapshot / restore
+    def snapshot(self) -> SimState:
+        """Capture MuJoCo's integration state, the model XML and robosuite's internals."""
+        import mujoco
+
+        model, data = self._mj()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(model, spec), dtype=np.float64)
+        mujoco.mj_getState(model, data, state, spec)
+        return SimState(
+            task=self.task,
+            mujoco=state,
+            flat=self.flat_state(),
+            model_xml=self._xml,
+            extras=self._get_extras(),
+        )
+
+    def restore(self, state: SimState) -> Observation:
+        """Restore a snapshot, recompiling only if its XML differs, and return the fresh obs.
+
+        Args:
+            state: a snapshot taken by any ``RobosuiteEnv`` of the same task.
+        """
+        import mujoco
+
+        if state.task != self.task:
+            raise ValueError(f"snapshot is for task {state.task!r}, this env is {self.task!r}")
+        if state.model_xml != self._xml:
+            self._rebuild(state.model_xml)
+        self._xml_source = None
+        model, data = self._mj()
+        mujoco.mj_setState(model, data, state.mujoco, mujoco.mjtState.mjSTATE_INTEGRATION)
+        self._set_extras(state.extras)
+        return self.observation()
+
+    def _rebuild(self, xml: str) -> None:
+        self.env.reset_from_xml_string(xml)
+
+    def _get_extras(self) -> dict[str, np.ndarray]:
+        env, robot = self.env, self.robot
+        controller = robot.controller
+        if getattr(controller, "interpolator_pos", None) or getattr(
+            controller, "interpolator_ori", None
+        ):
+            raise NotImplementedError("snapshot of controllers with interpolators")
+        extras = {f"env.{k}": _as_f64([getattr(env, k)]) for k in _ENV_COUNTERS}
+        extras["controller.new_update"] = _as_f64([controller.new_update])
+        for attr in _CONTROLLER_ATTRS:
+            if getattr(controller, attr, None) is not None:
+                extras[f"controller.{attr}"] = _as_f64(getattr(controller, attr))
+        extras["gripper.current_action"] = _as_f64(robot.gripper.current_action)
+        if robot.torques is not None:
+            extras["robot.torques"] = _as_f64(robot.torques)
+        for name in _BUFFER_NAMES:
+            for attr, value in vars(getattr(robot, name)).items():
+                if attr in _BUFFER_ATTRS:
+                    extras[f"robot.{name}.{attr}"] = _as_f64(value)
+        return extras
+
+    def _set_extras(self, extras: dict[str, np.ndarray]) -> None:
+        env, robot = self.env, self.robot
+        controller = robot.controller
+        env.timestep = int(extras["env.timestep"][0])
+        env.cur_time = float(extras["env.cur_time"][0])
+        env.done = bool(extras["env.done"][0])
+        controller.new_update = bool(extras["controller.new_update"][0])
+        for attr in _CONTROLLER_ATTRS:
+            value = extras.get(f"controller.{attr}")
+            # Memory layout matters bitwise (BLAS picks kernels by it): robosuite builds the
+            # Jacobians and mass matrix Fortran-ordered, and HDF5 reads back C order.
+            order = "F" if attr in _FORTRAN_ATTRS else "C"
+            setattr(controller, attr, None if value is None else np.array(value, order=order))
+        robot.gripper.current_action = np.array(extras["gripper.current_action"])
+        torques = extras.get("robot.torques")
+        robot.torques = None if torques is None else np.array(torques)
+        for name in _BUFFER_NAMES:
+            buffer = getattr(robot, name)
+            for attr in _BUFFER_ATTRS:
+                value = extras.get(f"robot.{name}.{attr}")
+                if value is not None:
+                    setattr(buffer, attr, int(value) if attr in _INT_ATTRS else np.array(value))
+
+    # ------------------------------------------------------------------ direct injection
+    def reset_to_flat(
+        self,
+        flat: np.ndarray,
+        model_xml: str | None = None,
+        gripper_action: float | None = None,
+    ) -> Observation:
+        """robomimic-style reset (``EnvRobosuite.reset_to``) to a flattened state row.
+
+        Optionally recompiles ``model_xml`` (after robosuite's ``edit_model_xml`` path fix-up),
+        resets robosuite deterministically (fresh controller, nullspace target = the robot's
+        ``init_qpos``), sets ``(time, qpos, qvel)`` and runs ``mj_forward``. Unlike robomimic,
+        the controller's kinematics are then refreshed and its goal set to the current pose
+        (robosuite would otherwise use kinematics cached at ``init_qpos`` for the first step),
+        and the gripper's integrated command is set so the fingers hold their current opening.
+        Not bitwise equal to prefix replay (warm-start, controller memory are lost).
+
+        Args:
+            flat: ``[time, qpos (nq), qvel (nv)]``, float64, radians / metres.
+            model_xml: the model XML recorded with the state; ``None`` keeps the current model.
+            gripper_action: integrated gripper command in [-1 open, +1 closed]; ``None`` infers
+                it from the finger positions.
+        """
+        if model_xml is not None and model_xml not in (self._xml, self._xml_source):
+            self._rebuild(self.env.edit_model_xml(model_xml))
+            self._xml_source = model_xml
+        else:
+            self._deterministic_soft_reset()
+        flat = np.asarray(flat, dtype=np.float64)
+        model = self.sim.model
+        if flat.shape != (1 + model.nq + model.nv,):
+            raise ValueError(
+                f"flat state must have {1 + model.nq + model.nv} entries, got {flat.shape}"
+            )
+        self.sim.set_state_from_flattened(flat)
+        self.sim.forward()
+        controller = self.robot.controller
+        controller.update(force=True)
+        controller.reset_goal()
+        self._set_gripper_action(gripper_action)
+        return self.observation()
+
+    def _deterministic_soft_reset(self) -> None:
+        self.env.deterministic_reset = True
+        try:
+            self.env.reset()
+        finally:
+            self.env.deterministic_reset = False
+
+    def _set_gripper_action(self, gripper_action: float | None) -> None:
+        robot = self.robot
+        if gripper_action is None:
+            ids = [self.sim.model.actuator_name2id(a) for a in robot.gripper.actuators]
+            ctrl_range = self.sim.model.actuator_ctrlrange[ids]
+            bias, weight = ctrl_range.mean(axis=1), 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+            qpos = self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes]
+            robot.gripper.current_action = np.clip((qpos - bias) / weight, -1.0, 1.0)
+            return
+        # Probe the gripper's "close" direction (e.g. Panda: [-1, +1]) from one integration step.
+        robot.gripper.current_action = np.zeros(robot.gripper.dof)
+        direction = np.sign(robot.gripper.format_action(np.ones(robot.gripper.dof)))
+        robot.gripper.current_action = np.clip(direction * float(gripper_action), -1.0, 1.0)
+
+    # ------------------------------------------------------------------ state access
+    def qpos(self) -> np.ndarray:
+        """Copy of MuJoCo ``qpos``, float64 (nq,), radians / metres."""
+        return self.sim.data.qpos.copy()
+
+    def set_qpos(self, qpos: np.ndarray) -> Observation:
+        """Overwrite ``qpos`` (qvel, ctrl, controller goals untouched) and refresh the obs.
+
+        The controller is told to re-read its kinematics on the next step (robosuite would
+        otherwise use pre-perturbation kinematics if this follows a reset directly).
+
+        Args:
+            qpos: (nq,) float64, radians / metres; free joints as (x, y, z, qw, qx, qy, qz).
+        """
+        qpos = np.asarray(qpos, dtype=np.float64)
+        if qpos.shape != self.sim.data.qpos.shape:
+            raise ValueError(f"qpos must have shape {self.sim.data.qpos.shape}, got {qpos.shape}")
+        self.sim.data.qpos[:] = qpos
+        self.robot.controller.new_update = True
+        return self.observation()
+
+    def eef_pos(self) -> np.ndarray:
+        """Grip-site position in the world frame, metres (3,)."""
+        return self.sim.data.site_xpos[self.robot.eef_site_id].copy()
+
+    def eef_mat(self) -> np.ndarray:
+        """Grip-site orientation (rotation matrix, world frame), (3, 3)."""
+        return self.sim.data.site_xmat[self.robot.eef_site_id].reshape(3, 3).copy()
+
+    def flat_state(self) -> np.ndarray:
+        """The robosuite flattened state (time, qpos, qvel), float64."""
+        return np.asarray(self.sim.get_state().flatten(), dtype=np.float64)
+
+    def model_xml(self) -> str:
+        """The exact XML string the current model was compiled from."""
+        return self._xml
+
+    def env_args(self) -> dict:
+        """The robomimic ``env_args``: ``{"env_name", "type": 1, "env_kwargs"}``."""
+        return {
+            "env_name": self.spec.env_name,
+            "type": ROBOSUITE_ENV_TYPE,
+            "env_kwargs": copy.deepcopy(self._kwargs),
+        }
+
+    def close(self) -> None:
+        """Release the simulator."""
+        if getattr(self, "env", None) is not None:
+            self.env.close()
+            self.env = None
+
+    def __repr__(self) -> str:
+        return f"RobosuiteEnv(task={self.task!r}, horizon={self.horizon})"

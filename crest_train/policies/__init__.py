@@ -1,0 +1,109 @@
+"""Policies behind one protocol (``base.Policy``) and a ``make_policy`` registry.
+
+LeRobot is imported lazily (it takes ~20 s): nothing here imports it until a LeRobot-backed
+policy is built.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from crest_train.policies.base import ObservationBatch, Policy
+from crest_train.policies.zero import ZeroPolicy
+
+SMALL_ACT: dict[str, Any] = {
+    "dim_model": 128,
+    "n_heads": 4,
+    "dim_feedforward": 512,
+    "n_encoder_layers": 2,
+    "n_decoder_layers": 1,
+    "n_vae_encoder_layers": 2,
+    "chunk_size": 20,
+    "n_action_steps": 20,
+    "optimizer_lr": 1e-4,
+}
+"""ACT small enough for CPU (~1 M parameters, ~160 ms/step at batch 64)."""
+
+SMALL_DIFFUSION: dict[str, Any] = {
+    "down_dims": (64, 128, 256),
+    "horizon": 16,
+    "n_action_steps": 8,
+    "num_inference_steps": 10,
+    "drop_n_last_frames": 7,
+}
+"""Diffusion Policy small enough for CPU (needs the ``lerobot[diffusion]`` extra)."""
+
+LEROBOT_PRESETS: dict[str, dict[str, Any]] = {
+    "crest_mlp": {},
+    "act": SMALL_ACT,
+    "diffusion": SMALL_DIFFUSION,
+}
+
+
+def _lerobot_factory(policy_type: str) -> Callable[..., Policy]:
+    def build(data: dict, seed: int = 0, device: str = "cpu", **overrides: Any) -> Policy:
+        from crest_train.policies.lerobot_policy import LeRobotPolicy
+
+        config = {**LEROBOT_PRESETS[policy_type], **overrides}
+        return LeRobotPolicy.from_config(policy_type, data, seed=seed, device=device, **config)
+
+    build.__doc__ = f"A fresh LeRobot '{policy_type}' policy (preset + overrides) for BC ``data``."
+    return build
+
+
+POLICIES: dict[str, Callable[..., Policy]] = {
+    "act": _lerobot_factory("act"),
+    "crest_mlp": _lerobot_factory("crest_mlp"),
+    "diffusion": _lerobot_factory("diffusion"),
+    "zero": ZeroPolicy,
+}
+
+
+def known_policies() -> list[str]:
+    """Sorted names of the registered policies."""
+    return sorted(POLICIES)
+
+
+def trainable_policies() -> list[str]:
+    """Sorted names of the policies BC can train (LeRobot types)."""
+    return sorted(LEROBOT_PRESETS)
+
+
+def make_policy(name: str, **kwargs: Any) -> Policy:
+    """Build a registered policy.
+
+    Args:
+        name: ``act``, ``crest_mlp``, ``diffusion`` (LeRobot types, built offline from
+            ``data=`` a BC data dict or LeRobot dataset stats; further kwargs override the
+            preset config, plus ``seed`` and ``device``) or ``zero`` (``action_dim=7``).
+        **kwargs: Passed to the policy's factory.
+
+    Raises:
+        ValueError: ``name`` is not registered (the message lists the known names).
+    """
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; known: {', '.join(sorted(POLICIES))}")
+    return POLICIES[name](**kwargs)
+
+
+def load_policy(path: str, device: str | None = None) -> Policy:
+    """A ``LeRobotPolicy`` from a saved directory (ours or LeRobot's)."""
+    from crest_train.policies.lerobot_policy import LeRobotPolicy
+
+    return LeRobotPolicy.from_pretrained(path, device=device)
+
+
+__all__ = [
+    "LEROBOT_PRESETS",
+    "POLICIES",
+    "ObservationBatch",
+    "Policy",
+    "SMALL_ACT",
+    "SMALL_DIFFUSION",
+    "ZeroPolicy",
+    "known_policies",
+    "load_policy",
+    "make_policy",
+    "trainable_policies",
+]

@@ -1,0 +1,270 @@
+"""``LeRobotPolicy``: the Policy protocol around any LeRobot ``PreTrainedPolicy`` + processors.
+
+Normalisation lives in LeRobot's pre/post-processors; this adapter owns per-environment
+observation histories and action queues so that B environments can start episodes at different
+times (LeRobot's ``select_action`` keeps one queue for the whole batch). Whenever any environment
+needs a new chunk, the model runs on the whole batch and only the environments that need it
+take their chunk: an environment's actions never depend on when the others reset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from crest_train.policies.base import ObservationBatch
+from crest_train.policies.bc import compute_stats
+
+STATE_KEY = "observation.state"
+ENV_KEY = "observation.environment_state"
+ACTION_KEY = "action"
+ACTION_LOW, ACTION_HIGH = -1.0, 1.0
+
+
+def register_crest_types() -> None:
+    """Import our LeRobot policy types so ``PreTrainedConfig`` can resolve them by name."""
+    import crest_train.policies.crest_mlp  # noqa: F401
+
+
+def _is_stats(obj: dict) -> bool:
+    return all(isinstance(v, dict) for v in obj.values())
+
+
+def _features(stats: dict[str, dict[str, Any]]) -> tuple[dict, dict]:
+    """Input (STATE, ENV) and output (ACTION) PolicyFeatures with shapes read off the stats."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    def feature(key: str, kind: FeatureType) -> PolicyFeature:
+        return PolicyFeature(type=kind, shape=tuple(np.shape(stats[key]["mean"])))
+
+    inputs = {STATE_KEY: feature(STATE_KEY, FeatureType.STATE)}
+    if ENV_KEY in stats:
+        inputs[ENV_KEY] = feature(ENV_KEY, FeatureType.ENV)
+    return inputs, {ACTION_KEY: feature(ACTION_KEY, FeatureType.ACTION)}
+
+
+def _with_env_normalisation(mapping: dict) -> dict:
+    """The mapping with an ``ENV`` entry (same mode as ``STATE``) if it lacks one."""
+    from lerobot.configs import NormalizationMode
+
+    mapping = dict(mapping)
+    mapping.setdefault("ENV", mapping.get("STATE", NormalizationMode.MEAN_STD))
+    return mapping
+
+
+def make_lerobot_config(policy_type: str, stats: dict, device: str = "cpu", **overrides):
+    """A LeRobot config of ``policy_type`` for our state-only features, buildable offline.
+
+    Forces ``pretrained_backbone_weights=None`` (no ImageNet download) and ``push_to_hub=False``
+    where the config has them, and adds ``ENV`` to ``normalization_mapping`` when missing.
+    """
+    from lerobot.configs import PreTrainedConfig
+
+    register_crest_types()
+    known = PreTrainedConfig.get_known_choices()
+    if policy_type not in known:
+        raise ValueError(f"unknown LeRobot policy type {policy_type!r}; known: {sorted(known)}")
+    cls = PreTrainedConfig.get_choice_class(policy_type)
+    fields = cls.__dataclass_fields__
+    for name, value in (("pretrained_backbone_weights", None), ("push_to_hub", False)):
+        if name in fields:
+            overrides.setdefault(name, value)
+    inputs, outputs = _features(stats)
+    cfg = cls(input_features=inputs, output_features=outputs, device=device, **overrides)
+    cfg.normalization_mapping = _with_env_normalisation(cfg.normalization_mapping)
+    return cfg
+
+
+class LeRobotPolicy:
+    """A LeRobot policy acting on batches of numpy observations from B environments.
+
+    Attributes:
+        model: The LeRobot ``PreTrainedPolicy`` (consumes normalised tensors).
+        preprocessor: LeRobot pipeline: raw observation dict -> normalised tensors on device.
+        postprocessor: LeRobot pipeline: normalised actions -> raw actions on cpu.
+    """
+
+    def __init__(self, model, preprocessor, postprocessor):
+        self.model = model
+        self.preprocessor = preprocessor
+        self.postprocessor = postprocessor
+        self.model.eval()
+        self.reset(1)
+
+    # construction / persistence -------------------------------------------------------------
+
+    @classmethod
+    def from_config(
+        cls,
+        policy_type: str,
+        stats_or_data: dict,
+        *,
+        seed: int = 0,
+        device: str = "cpu",
+        **config_overrides: Any,
+    ) -> LeRobotPolicy:
+        """A freshly initialised policy, built offline.
+
+        Args:
+            policy_type: A registered LeRobot type (``crest_mlp``, ``act``, ``diffusion``, ...).
+            stats_or_data: LeRobot ``dataset_stats`` (key -> {"mean", "std", ...}) or a BC data
+                dict, from which ``compute_stats`` derives them.
+            seed: Seed of the weight initialisation (global torch RNG is restored afterwards).
+            device: Torch device of model and processors.
+            **config_overrides: Fields of the policy's config class (e.g. ``chunk_size=20``).
+        """
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        stats = stats_or_data if _is_stats(stats_or_data) else compute_stats(stats_or_data)
+        cfg = make_lerobot_config(policy_type, stats, device=device, **config_overrides)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = get_policy_class(cfg.type)(cfg).to(device)
+        pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+        return cls(model, pre, post)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | None = None) -> LeRobotPolicy:
+        """Load a directory written by ``save`` (or by LeRobot's own training script)."""
+        from lerobot.configs import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        register_crest_types()
+        cfg = PreTrainedConfig.from_pretrained(path)
+        overrides = {}
+        if device is not None:
+            cfg.device = device
+            overrides = {"device_processor": {"device": device}}
+        model = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
+        pre, post = make_pre_post_processors(
+            cfg, pretrained_path=str(path), preprocessor_overrides=overrides
+        )
+        return cls(model, pre, post)
+
+    def save(self, path: str | Path) -> Path:
+        """Write config.json, model.safetensors and both processors' files into ``path``."""
+        path = Path(path)
+        self.model.save_pretrained(path)
+        self.preprocessor.save_pretrained(path)
+        self.postprocessor.save_pretrained(path)
+        return path
+
+    def set_stats(self, stats: dict[str, dict[str, Any]]) -> None:
+        """Replace the normalisation statistics of both processors."""
+        from lerobot.processor.normalize_processor import hotswap_stats
+
+        self.preprocessor = hotswap_stats(self.preprocessor, stats)
+        self.postprocessor = hotswap_stats(self.postprocessor, stats)
+
+    # properties -------------------------------------------------------------------------------
+
+    @property
+    def config(self):
+        """The LeRobot ``PreTrainedConfig``."""
+        return self.model.config
+
+    @property
+    def n_action_steps(self) -> int:
+        """Actions executed per predicted chunk (1 without chunking)."""
+        return int(getattr(self.config, "n_action_steps", 1) or 1)
+
+    @property
+    def n_obs_steps(self) -> int:
+        """Observation frames the model conditions on."""
+        return int(self.config.n_obs_steps)
+
+    @property
+    def policy_id(self) -> str:
+        """``<type>-<sha256 of weights and normalisation stats, 12 hex>``."""
+        digest = hashlib.sha256()
+        for name, tensor in sorted(self.model.state_dict().items()):
+            digest.update(name.encode())
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        for name, tensor in sorted(self._stats_tensors().items()):
+            digest.update(name.encode())
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        return f"{self.config.type}-{digest.hexdigest()[:12]}"
+
+    def _stats_tensors(self) -> dict[str, Tensor]:
+        out = {}
+        for i, step in enumerate(self.preprocessor.steps):
+            for key, stats in getattr(step, "_tensor_stats", {}).items():
+                out.update({f"{i}/{key}/{s}": t for s, t in stats.items()})
+        return out
+
+    # acting -----------------------------------------------------------------------------------
+
+    def reset(self, n_envs: int = 1) -> None:
+        """Start ``n_envs`` fresh episodes: clear every history and action queue."""
+        self.n_envs = n_envs
+        self.model.reset()
+        self._history: list[deque] = [deque(maxlen=self.n_obs_steps) for _ in range(n_envs)]
+        self._queues: list[deque] = [deque() for _ in range(n_envs)]
+
+    def reset_envs(self, env_ids: list[int] | np.ndarray) -> None:
+        """Start fresh episodes in some environments only; the others continue."""
+        for i in np.asarray(env_ids, dtype=int).reshape(-1):
+            self._history[i].clear()
+            self._queues[i].clear()
+
+    def act(self, obs: ObservationBatch) -> np.ndarray:
+        """One action per environment.
+
+        Args:
+            obs: Feature name -> float32 (B, D) with B == ``n_envs``; keys other than the
+                model's input features are ignored.
+
+        Returns:
+            float32 (B, A) actions clipped to [-1, 1].
+        """
+        normed = self._normalise(obs)
+        self._push_history(normed)
+        if any(not q for q in self._queues):
+            chunk = self.predict_chunk_normalised(self._stacked_history())
+            for i, queue in enumerate(self._queues):
+                if not queue:
+                    queue.extend(chunk[i])
+        return np.stack([q.popleft() for q in self._queues])
+
+    def predict_chunk_normalised(self, batch: dict[str, Tensor]) -> np.ndarray:
+        """Raw actions (B, n_action_steps, A), clipped, for already-normalised observations."""
+        with torch.no_grad():
+            chunk = self.model.predict_action_chunk(batch)[:, : self.n_action_steps]
+            actions = self.postprocessor(chunk)
+        actions = actions.detach().cpu().numpy().astype(np.float32)
+        return np.clip(actions, ACTION_LOW, ACTION_HIGH)
+
+    def _normalise(self, obs: ObservationBatch) -> dict[str, Tensor]:
+        keys = list(self.config.input_features)
+        missing = [k for k in keys if k not in obs]
+        if missing:
+            raise KeyError(f"observation lacks {missing}; policy inputs are {keys}")
+        batch = {k: torch.as_tensor(np.asarray(obs[k], np.float32)) for k in keys}
+        sizes = {k: v.shape[0] for k, v in batch.items()}
+        if any(v.ndim != 2 or v.shape[0] != self.n_envs for v in batch.values()):
+            raise ValueError(f"expected (n_envs={self.n_envs}, D) per key, got {sizes}")
+        with torch.no_grad():
+            out = self.preprocessor(batch)
+        return {k: out[k] for k in keys}
+
+    def _push_history(self, normed: dict[str, Tensor]) -> None:
+        for i, hist in enumerate(self._history):
+            frame = {k: v[i] for k, v in normed.items()}
+            while len(hist) < hist.maxlen - 1:
+                hist.append(frame)
+            hist.append(frame)
+
+    def _stacked_history(self) -> dict[str, Tensor]:
+        """(B, D) per key for single-frame models, else (B, n_obs_steps, D)."""
+        keys = self._history[0][0].keys()
+        if self.n_obs_steps == 1:
+            return {k: torch.stack([h[-1][k] for h in self._history]) for k in keys}
+        return {
+            k: torch.stack([torch.stack([f[k] for f in h]) for h in self._history]) for k in keys
+        }

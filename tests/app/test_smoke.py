@@ -1,0 +1,42 @@
+"""The whole `+experiment=smoke` path in a fresh interpreter, as a user runs it."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+def test_smoke_experiment(tmp_path):
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "crest_train",
+        "+experiment=smoke",
+        f"hydra.run.dir={run_dir}",
+        "progress=false",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("report.md", "metrics.json", "rows.jsonl", "r_sigma.png", "demos.hdf5"):
+        assert (run_dir / name).exists(), name
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["stages"] == ["0_base", "1_dart"]
+    rows = [json.loads(line) for line in (run_dir / "rows.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in rows} == {"0_base", "1_dart"}
+    n_rows = len(rows)
+    # Rerunning in the same directory resumes: no rollout is redone or duplicated.
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len((run_dir / "rows.jsonl").read_text().splitlines()) == n_rows
+
+
+def test_bad_override_is_one_line_error(tmp_path):
+    cmd = [sys.executable, "-m", "crest_train", "algo.name=foo", f"hydra.run.dir={tmp_path}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "unknown algo 'foo'; known: dart" in proc.stderr

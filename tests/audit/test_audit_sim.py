@@ -1,0 +1,86 @@
+"""The thin audit on the real simulator: candidates, validity, perturbation, rows."""
+
+import numpy as np
+import pytest
+
+from crest_train.audit.auditor import AuditPlan, audit_jobs, run_and_record
+from crest_train.audit.candidates import build_candidates, subset_hash, verify
+from crest_train.audit.perturbations import make_perturbation
+from crest_train.audit.rollout import run_jobs
+from crest_train.audit.rows import RowWriter, read_rows
+from crest_train.datasets.generate import generate_demos
+from crest_train.envs import make_env
+from crest_train.envs.experts import make_expert
+from crest_train.policies.scripted import ScriptedPolicy
+from crest_train.policies.zero import ZeroPolicy
+
+
+@pytest.fixture(scope="module")
+def setup():
+    demos = generate_demos(lambda: make_env("lift"), make_expert("lift"), 2, seed=3, progress=False)
+    envs = [make_env("lift") for _ in range(3)]
+    cands = build_candidates(envs[0], demos, [0.25, 0.5, 0.75])
+    verdicts = verify(envs[0], cands, demos)
+    return demos, envs, cands, verdicts
+
+
+def test_candidates_are_prefix_replays(setup):
+    demos, envs, cands, _ = setup
+    assert len(cands) == 6
+    c = cands[1]  # demo_0 at tau 0.5
+    assert c.k == int(0.5 * demos[0].length) and c.remaining == demos[0].length - c.k
+    # the snapshot equals the recorded state after k actions
+    assert np.array_equal(c.state.flat, demos[0].states[c.k])
+
+
+def test_expert_suffix_validates_own_demos(setup):
+    _, _, _, verdicts = setup
+    assert all(v.valid for v in verdicts)  # the expert's own suffix solves its own states
+    assert not any(v.zero_terminal for v in verdicts)
+
+
+def test_robot_joint_touches_only_arm_qpos(setup):
+    _, envs, cands, _ = setup
+    env = envs[0]
+    env.restore(cands[2].state)
+    q0, v0 = env.qpos(), env.sim.data.qvel.copy()
+    m = make_perturbation("robot_joint")(env, 0.03, np.random.default_rng(0))
+    dq = env.qpos() - q0
+    arm = np.asarray(env.arm_qpos_indices)
+    other = np.setdiff1d(np.arange(dq.size), arm)
+    assert np.all(dq[arm] != 0) and np.all(dq[other] == 0)
+    assert np.array_equal(env.sim.data.qvel, v0)
+    z = np.random.default_rng(0).standard_normal(7)
+    assert m["qpos_l2"] == pytest.approx(np.linalg.norm(0.03 * z))
+    assert 0 < m["eef_shift"] < 0.2
+
+
+def _plan(cands, verdicts):
+    kept = [c for c, v in zip(cands, verdicts, strict=True) if v.verified]
+    return AuditPlan(kept, "robot_joint", [0.03], 1, 20, 0, subset_hash([c.state_id for c in kept]))
+
+
+def test_rows_are_deterministic_and_resumable(setup, tmp_path):
+    _, envs, cands, verdicts = setup
+    plan = _plan(cands, verdicts)
+    jobs = audit_jobs(plan, "s", "scripted")
+    policy = ScriptedPolicy(lambda: make_expert("lift"), envs)
+    w = RowWriter(tmp_path / "a.jsonl")
+    assert run_and_record(envs, policy, jobs, w, {}, "t", progress=False) == len(jobs)
+    assert run_and_record(envs, policy, jobs, w, {}, "t", progress=False) == 0  # resume
+    w2 = RowWriter(tmp_path / "b.jsonl")
+    run_and_record(envs, policy, jobs, w2, {}, "t", progress=False)
+    assert read_rows(tmp_path / "a.jsonl") == read_rows(tmp_path / "b.jsonl")
+    rows = read_rows(tmp_path / "a.jsonl")
+    clean = [r for r in rows if r["sigma"] == 0.0]
+    assert all(r["success"] and r["status"] == "ok" for r in clean)  # closed-loop expert
+    assert {r["subset_hash"] for r in rows} == {plan.subset_hash}
+
+
+def test_zero_policy_fails_from_verified_states(setup):
+    _, envs, cands, verdicts = setup
+    plan = _plan(cands, verdicts)
+    jobs = [j for j in audit_jobs(plan, "z", "zero") if j.sigma == 0.0]
+    outs = list(run_jobs(envs, ZeroPolicy(), jobs, progress=False))
+    assert not any(o["success"] for o in outs)  # sanity: states are not trivially terminal
+    assert all(o["steps"] == j.horizon for o, j in zip(outs, jobs, strict=True))

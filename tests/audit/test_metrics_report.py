@@ -1,0 +1,105 @@
+import json
+
+import pytest
+
+from crest_train.audit.metrics import run_metrics, stage_metrics
+from crest_train.audit.report import build_report
+
+
+def _rows(stage, counts, n, official=(9, 10)):
+    """counts: sigma -> successes out of n (one seed)."""
+    rows = []
+    for sigma, k in counts.items():
+        for i in range(n):
+            rows.append(
+                dict(
+                    stage=stage,
+                    kind="crest",
+                    split="audit",
+                    state_id=f"s{i}",
+                    family="robot_joint",
+                    sigma=sigma,
+                    seed_index=0,
+                    policy_id=stage,
+                    success=i < k,
+                    status="ok",
+                    qpos_l2=sigma * 2.6,
+                    eef_shift=sigma,
+                )
+            )
+    for i in range(official[1]):
+        rows.append(
+            dict(
+                stage=stage,
+                kind="official_start",
+                split="heldout_seeds",
+                state_id=f"start{i}",
+                family="none",
+                sigma=0.0,
+                seed_index=0,
+                policy_id=stage,
+                success=i < official[0],
+                status="ok",
+            )
+        )
+    return rows
+
+
+def test_stage_metrics_paper_counts_and_error_exclusion():
+    rows = _rows("a", {0.0: 82, 0.01: 81, 0.03: 63}, 85)
+    rows.append(
+        dict(
+            stage="a",
+            kind="crest",
+            split="audit",
+            state_id="s99",
+            family="robot_joint",
+            sigma=0.03,
+            seed_index=0,
+            policy_id="a",
+            success=False,
+            status="error",
+        )
+    )
+    m = stage_metrics(rows)
+    assert m["r_sigma"]["0.03"]["n"] == 85 and m["r_sigma"]["0.03"]["errors"] == 1
+    assert round(m["auc"], 3) == 0.884
+    assert m["gap"] == pytest.approx((82 - 63) / 85)
+    assert m["official_start"]["k"] == 9
+    assert m["states"] == 86  # the error row's state is counted, not hidden
+
+
+def test_run_metrics_gain_and_clean_rule():
+    rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10}, 20)
+    rows += _rows("1_dart", {0.0: 18, 0.01: 17, 0.03: 15}, 20)
+    rows += _rows("2_dart", {0.0: 15, 0.01: 15, 0.03: 15}, 20)
+    m = run_metrics(rows, ["0_base", "1_dart", "2_dart"])
+    base, d1, d2 = (m["per_stage"][s] for s in m["stages"])
+    # hand: base (0.01*(0.9+0.75)/2 + 0.02*(0.75+0.5)/2)/0.03 = 0.69167
+    assert base["auc"] == pytest.approx((0.01 * 1.65 / 2 + 0.02 * 1.25 / 2) / 0.03)
+    assert d1["auc_gain_base"] == pytest.approx(d1["auc"] - base["auc"])
+    assert d1["clean_held"] is True
+    assert d2["clean_held"] is False  # 0.75 vs 0.90: 15 points
+    assert d2["auc_gain_prev"] == pytest.approx(d2["auc"] - d1["auc"])
+
+
+def test_build_report_from_rows_alone(tmp_path):
+    rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10, 0.1: 3}, 20)
+    rows += _rows("1_dart", {0.0: 19, 0.01: 17, 0.03: 15, 0.1: 6}, 20)
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "run_info.json").write_text(
+        json.dumps({"stages": ["0_base", "1_dart"], "wall_time_s": 61.0})
+    )
+    m = build_report(tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "| 1_dart |" in md and "Wall time: 61 s" in md
+    assert f"{m['per_stage']['1_dart']['auc']:.3f}" in md
+    assert json.loads((tmp_path / "metrics.json").read_text())["stages"] == ["0_base", "1_dart"]
+    assert (tmp_path / "r_sigma.png").stat().st_size > 1000
+
+
+def test_report_cli_missing_rows(tmp_path, capsys):
+    from crest_train.audit.report import main
+
+    assert main([str(tmp_path)]) == 2
+    assert "rows.jsonl: no rows" in capsys.readouterr().err

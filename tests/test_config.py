@@ -1,0 +1,58 @@
+"""Compose every config file in conf/ and turn it into typed objects; bad values fail early."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+import crest_train
+from crest_train.config import Config, register_configs, to_config
+
+CONF = Path(crest_train.__file__).parent / "conf"
+register_configs()
+
+
+def _compose(overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+@pytest.mark.parametrize(
+    "group,name",
+    [(p.parent.name, p.stem) for p in sorted(CONF.glob("*/*.yaml"))],
+)
+def test_every_config_file_composes(group, name):
+    override = f"+experiment={name}" if group == "experiment" else f"{group}={name}"
+    cfg = to_config(_compose([override]))
+    assert isinstance(cfg, Config)
+
+
+def test_experiment_presets_differ():
+    smoke = to_config(_compose(["+experiment=smoke"]))
+    full = to_config(_compose(["+experiment=dart_recovery"]))
+    assert smoke.demos.n_train < full.demos.n_train
+    assert full.audit.sigmas == [0.01, 0.03, 0.1] and full.audit.phases == [0.25, 0.5, 0.75]
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("algo.name=foo", "unknown algo 'foo'; known: dart"),
+        ("task.name=foo", "unknown task 'foo'; known: lift"),
+        ("audit.family=foo", "unknown audit.family 'foo'; known: robot_joint"),
+        ("policy.type=foo", "unknown policy 'foo'; known:"),
+        ("audit.sigmas=[0.01,0.1]", "audit.sigmas: must contain audit.auc_upper=0.03"),
+        ("audit.phases=[1.5]", "audit.phases"),
+        ("demos.n_audit=0", "demos.n_audit: must be >= 1"),
+        ("wandb.mode=cloud", "wandb.mode"),
+    ],
+)
+def test_bad_values_fail_with_field_name(override, message):
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("(", r"\(")):
+        to_config(_compose([override]))
+
+
+def test_unknown_key_is_rejected():
+    # OmegaConf.to_object silently drops a key added with '+'; to_config names it.
+    with pytest.raises(ValueError, match="audit.nosuchfield: unknown field; known: auc_upper"):
+        to_config(_compose(["+audit.nosuchfield=1"]))
