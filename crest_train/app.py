@@ -72,12 +72,12 @@ def prepare_demos(cfg: Config, make_env, run_dir: Path, progress: bool):
     return demos[: cfg.demos.n_train], demos[cfg.demos.n_train :]
 
 
-def verified_set(env, demos, phases, zero_steps):
+def verified_set(env, demos, phases, zero_steps, progress: bool = True):
     """Candidates by prefix replay, their verdicts, and the verified ones (in candidate order)."""
     from crest_train.audit.candidates import build_candidates, verify
 
-    cands = build_candidates(env, demos, phases)
-    verdicts = verify(env, cands, demos, zero_steps)
+    cands = build_candidates(env, demos, phases, progress)
+    verdicts = verify(env, cands, demos, zero_steps, progress)
     kept = [c for c, v in zip(cands, verdicts, strict=True) if v.verified]
     return cands, verdicts, kept
 
@@ -136,8 +136,9 @@ class Runner:
             self.cfg, self.make_env, self.run_dir, self.progress
         )
         self.envs = [self.make_env() for _ in range(a.n_envs)]
-        cands, verdicts, kept = verified_set(self.envs[0], self.audit_demos, a.phases, a.zero_steps)
-        _, _, self.resets = verified_set(self.envs[0], self.train_demos, a.phases, a.zero_steps)
+        env0, pb = self.envs[0], self.progress
+        cands, verdicts, kept = verified_set(env0, self.audit_demos, a.phases, a.zero_steps, pb)
+        _, _, self.resets = verified_set(env0, self.train_demos, a.phases, a.zero_steps, pb)
         if not kept:
             raise RuntimeError("no audit candidate passed the expert-suffix validity filter")
         if not self.resets:

@@ -58,11 +58,11 @@ class Verdict:
 
 
 def build_candidates(
-    env: SimEnv, demos: Sequence[Demo], phases: Sequence[float]
+    env: SimEnv, demos: Sequence[Demo], phases: Sequence[float], progress: bool = True
 ) -> list[Candidate]:
     """Replay each demo's expert prefix to every phase and snapshot the state there."""
     out = []
-    for demo in tqdm(demos, desc="prefix replay", leave=False):
+    for demo in tqdm(demos, desc="prefix replay", leave=False, disable=not progress):
         start_demo(env, demo)
         t = 0
         for phase in sorted(phases):
@@ -98,13 +98,17 @@ def judge(env: SimEnv, cand: Candidate, demo: Demo, zero_steps: int = 10) -> Ver
 
 
 def verify(
-    env: SimEnv, cands: Sequence[Candidate], demos: Sequence[Demo], zero_steps: int = 10
+    env: SimEnv,
+    cands: Sequence[Candidate],
+    demos: Sequence[Demo],
+    zero_steps: int = 10,
+    progress: bool = True,
 ) -> list[Verdict]:
     """Judge every candidate (one verdict each, same order)."""
     by_name = {d.name: d for d in demos}
     return [
         judge(env, c, by_name[c.demo], zero_steps)
-        for c in tqdm(cands, desc="validity", leave=False)
+        for c in tqdm(cands, desc="validity", leave=False, disable=not progress)
     ]
 
 

@@ -49,7 +49,7 @@ class CrestMLPConfig(PreTrainedConfig):
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=_default_normalization
     )
-    hidden_dims: tuple[int, ...] = (256, 256)
+    hidden_dims: tuple[int, ...] = (512, 512, 512)
     activation: str = "relu"
     dropout: float = 0.0
     layer_norm: bool = False

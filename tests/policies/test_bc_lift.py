@@ -1,0 +1,32 @@
+"""The default policy trained by BC on scripted lift demos reaches >= 90% on held-out seeds."""
+
+import pytest
+
+from crest_train.audit.auditor import official_start_jobs
+from crest_train.audit.rollout import run_jobs
+from crest_train.datasets.generate import bc_arrays, generate_demos
+from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
+from crest_train.envs.experts import make_expert
+from crest_train.policies import make_policy
+from crest_train.policies.bc import train_bc
+
+
+@pytest.mark.slow
+def test_crest_mlp_official_start_success_on_50_heldout_seeds():
+    demos = generate_demos(
+        lambda: make_env("lift"), make_expert("lift"), 40, seed=0, progress=False
+    )
+    data = bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY))
+    policy = make_policy("crest_mlp", data=data, seed=0)
+    train_bc(policy, data, steps=3000, batch_size=256, seed=0, progress=False)
+    envs = [make_env("lift") for _ in range(8)]
+    starts = []
+    for seed in range(100_000, 100_050):  # disjoint from the demo seeds 0..~40
+        envs[0].reset(seed=seed)
+        starts.append((seed, envs[0].snapshot()))
+    jobs = official_start_jobs(starts, "lift", envs[0].horizon, "t", policy.policy_id)
+    outs = list(run_jobs(envs, policy, jobs, progress=False))
+    k = sum(o["success"] for o in outs)
+    print(f"official-start success: {k}/50")
+    assert all(o["status"] == "ok" for o in outs)
+    assert k >= 45
