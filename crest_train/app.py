@@ -23,17 +23,19 @@ def code_version() -> str:
     """Package version plus the git commit when run from a checkout."""
     from crest_train import __version__
 
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).parent,
-            timeout=5,
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], capture_output=True, text=True, cwd=Path(__file__).parent, timeout=5
         ).stdout.strip()
+
+    try:
+        sha = git("rev-parse", "--short", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no")) if sha else False
     except (OSError, subprocess.SubprocessError):
-        sha = ""
-    return f"{__version__}+{sha}" if sha else __version__
+        sha, dirty = "", False
+    if not sha:
+        return __version__
+    return f"{__version__}+{sha}" + (".dirty" if dirty else "")
 
 
 def config_hash(cfg: Config) -> str:
