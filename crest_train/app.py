@@ -39,8 +39,12 @@ def code_version() -> str:
 
 
 def config_hash(cfg: Config) -> str:
-    """12 hex digits of the resolved config (JSON, sorted keys)."""
-    return hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:12]
+    """12 hex digits of the resolved config (JSON, sorted keys).
+
+    Fields that cannot change a row (progress bars, wandb logging) are left out.
+    """
+    fields = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "wandb")}
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def make_task_env(task: str, horizon: int):
