@@ -1,11 +1,23 @@
-"""Per-stage audit metrics computed from rows alone (never from in-memory counters)."""
+"""Per-stage audit metrics computed from rows alone (never from in-memory counters).
+
+JSON-ready: sigma keys are strings (``f"{sigma:g}"``); rates are fractions; error rows are
+excluded from every rate and counted.
+"""
 
 from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Sequence
 
-from crest_train.audit.stats import recovery_radius, small_disturbance_auc, wilson_interval
+import numpy as np
+
+from crest_train.audit.stats import (
+    paired_bootstrap_diff,
+    recovery_radius,
+    small_disturbance_auc,
+    wilson_interval,
+)
+from crest_train.audit.tables import bootstrap_table, excluded_state_bounds, per_task_auc
 
 
 def _rate(rows: Sequence[dict]) -> dict:
@@ -21,33 +33,44 @@ def _rate(rows: Sequence[dict]) -> dict:
     }
 
 
-def stage_metrics(rows: Sequence[dict], auc_upper: float = 0.03) -> dict:
-    """Metrics of one stage's rows.
+def _mean(xs: Sequence[float]) -> float:
+    return float(sum(xs) / len(xs)) if xs else 0.0
 
-    Returns:
-        ``official_start`` (rate dict), ``states`` (matched set size), ``r_sigma`` (sigma ->
-        rate dict, pooled over noise seeds; sigma 0 is the matched clean rate R_0), ``auc``
-        (normalised trapezoid over [0, auc_upper]), ``gap`` (R_0 - R_upper), ``radius``
-        (recovery radius, alpha 0.8), ``mean_qpos_l2`` / ``mean_eef_shift`` per sigma, ``errors``.
-    """
-    official = [r for r in rows if r["kind"] == "official_start"]
-    crest = [r for r in rows if r["kind"] == "crest"]
-    by_sigma: dict[float, list[dict]] = defaultdict(list)
-    for r in crest:
-        by_sigma[float(r["sigma"])].append(r)
-    r_sigma = {s: _rate(rs) for s, rs in sorted(by_sigma.items())}
+
+def _by_sigma(rows: Sequence[dict]) -> dict[float, list[dict]]:
+    out: dict[float, list[dict]] = defaultdict(list)
+    for r in rows:
+        out[float(r["sigma"])].append(r)
+    return dict(sorted(out.items()))
+
+
+def _jsonable(x):
+    """Float sigma keys -> strings, numpy scalars -> Python, recursively."""
+    if isinstance(x, dict):
+        return {(f"{k:g}" if isinstance(k, float) else k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
+    """R_sigma (Wilson), scale audit, AUC, gap and radius of one stage's crest rows."""
+    by_sigma = _by_sigma(crest)
+    r_sigma = {s: _rate(rs) for s, rs in by_sigma.items()}
     out: dict = {
-        "official_start": _rate(official) if official else None,
         "states": len({r["state_id"] for r in crest}),
         "r_sigma": {f"{s:g}": v for s, v in r_sigma.items()},
         "scale": {
             f"{s:g}": {
-                "mean_qpos_l2": _mean([r.get("qpos_l2", 0.0) for r in rs]),
-                "mean_eef_shift": _mean([r.get("eef_shift", 0.0) for r in rs]),
+                "mean_qpos_l2": _mean([r.get("qpos_l2", 0.0) for r in rs if r["status"] == "ok"]),
+                "mean_eef_shift": _mean(
+                    [r.get("eef_shift", 0.0) for r in rs if r["status"] == "ok"]
+                ),
             }
-            for s, rs in sorted(by_sigma.items())
+            for s, rs in by_sigma.items()
         },
-        "errors": sum(r["status"] != "ok" for r in rows),
     }
     sig = list(r_sigma)
     rates = [r_sigma[s]["rate"] for s in sig]
@@ -59,25 +82,100 @@ def stage_metrics(rows: Sequence[dict], auc_upper: float = 0.03) -> dict:
     return out
 
 
-def _mean(xs: Sequence[float]) -> float:
-    return float(sum(xs) / len(xs)) if xs else 0.0
+def stage_metrics(
+    rows: Sequence[dict],
+    auc_upper: float = 0.03,
+    n_candidates: int | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+) -> dict:
+    """Metrics of one stage's rows.
+
+    Returns:
+        ``official_start`` (rate dict), ``states``, ``r_sigma`` (sigma -> rate dict pooled over
+        noise seeds; sigma 0 is the matched clean rate R_0), ``scale`` (mean arm-qpos L2 and EEF
+        shift per sigma), ``auc``, ``gap`` (R_0 - R_upper), ``radius`` (alpha 0.8),
+        ``bootstrap`` (state/task-clustered CIs, paired deltas: tables.bootstrap_table),
+        ``per_task`` (AUC per task over the full grid, fragile first), ``excluded_bounds``
+        (per sigma, when ``n_candidates`` is given), ``errors``.
+    """
+    official = [r for r in rows if r["kind"] == "official_start"]
+    crest = [r for r in rows if r["kind"] == "crest"]
+    out: dict = {"official_start": _rate(official) if official else None}
+    out.update(curve_metrics(crest, auc_upper))
+    out["errors"] = sum(r["status"] != "ok" for r in rows)
+    if crest:
+        out["bootstrap"] = _jsonable(bootstrap_table(crest, n_boot=n_boot, seed=seed))
+        if any(float(r["sigma"]) == 0.0 for r in crest):
+            out["per_task"] = _jsonable(per_task_auc(crest, upper=None))
+    if n_candidates and crest:
+        per_state_seed = {s: d for s, d in out["r_sigma"].items()}
+        n_seeds = {s: max(1, d["n"] // max(1, out["states"])) for s, d in per_state_seed.items()}
+        out["excluded_bounds"] = {
+            s: excluded_state_bounds(d["k"], d["n"], n_candidates * n_seeds[s])
+            for s, d in per_state_seed.items()
+            if d["n"] <= n_candidates * n_seeds[s]
+        }
+    return out
+
+
+def state_aucs(crest: Sequence[dict], upper: float) -> dict[str, float]:
+    """Per-state AUC over [0, upper] of the state's R_sigma (mean over its noise seeds).
+
+    AUC is linear in the rates, so the mean of per-state AUCs is the pooled AUC of a matched
+    set, and a paired bootstrap over states gives the AUC gain's interval. States with an
+    error row or a missing grid point are left out.
+    """
+    per: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
+    bad = set()
+    for r in crest:
+        if r["status"] != "ok":
+            bad.add(r["state_id"])
+        per[r["state_id"]][float(r["sigma"])].append(float(bool(r["success"])))
+    out = {}
+    for sid, by_sigma in per.items():
+        if sid in bad or 0.0 not in by_sigma or not any(abs(s - upper) < 1e-12 for s in by_sigma):
+            continue
+        sig = sorted(by_sigma)
+        out[sid] = small_disturbance_auc(sig, [np.mean(by_sigma[s]) for s in sig], upper=upper)
+    return out
+
+
+def auc_gain_ci(base: Sequence[dict], stage: Sequence[dict], upper: float, seed: int = 0) -> dict:
+    """Paired (over states) bootstrap interval of AUC(stage) - AUC(base) on the common states."""
+    a, b = state_aucs(stage, upper), state_aucs(base, upper)
+    common = sorted(set(a) & set(b))
+    if not common:
+        return {"estimate": float("nan"), "low": float("nan"), "high": float("nan"), "n": 0}
+    res = paired_bootstrap_diff([a[s] for s in common], [b[s] for s in common], seed=seed)
+    res["unpaired"] = len(set(a) ^ set(b))
+    return res
 
 
 def run_metrics(
-    rows: Sequence[dict], stages: Sequence[str], auc_upper: float = 0.03, clean_tol: float = 0.02
+    rows: Sequence[dict],
+    stages: Sequence[str],
+    auc_upper: float = 0.03,
+    clean_tol: float = 0.02,
+    n_candidates: int | None = None,
+    n_boot: int = 10_000,
 ) -> dict:
     """Metrics for every stage in order, with AUC gains and the fixed-clean-rate rule.
 
-    ``auc_gain_prev`` is against the previous stage, ``auc_gain_base`` against the first;
-    ``clean_held`` says whether |R_0 - R_0(base)| <= ``clean_tol`` (fraction).
+    ``auc_gain_prev`` is against the previous stage, ``auc_gain_base`` against the first (with
+    ``auc_gain_ci``, a paired state bootstrap); ``clean_held`` says whether
+    |R_0 - R_0(base)| <= ``clean_tol`` (a fraction).
     """
-    per = {s: stage_metrics([r for r in rows if r["stage"] == s], auc_upper) for s in stages}
+    by_stage = {s: [r for r in rows if r["stage"] == s] for s in stages}
+    per = {s: stage_metrics(by_stage[s], auc_upper, n_candidates, n_boot) for s in stages}
+    crest = {s: [r for r in by_stage[s] if r["kind"] == "crest"] for s in stages}
     base = per[stages[0]] if stages else None
     prev = None
     for s in stages:
         m = per[s]
         if base is not None and s != stages[0] and "auc" in m and "auc" in base:
             m["auc_gain_base"] = m["auc"] - base["auc"]
+            m["auc_gain_ci"] = auc_gain_ci(crest[stages[0]], crest[s], auc_upper)
             r0, b0 = m["r_sigma"]["0"]["rate"], base["r_sigma"]["0"]["rate"]
             m["clean_held"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
         if prev is not None and "auc" in m and "auc" in prev:

@@ -38,33 +38,145 @@ def stage_table(metrics: dict) -> list[str]:
     per = metrics["per_stage"]
     sigmas = sorted({s for m in per.values() for s in m["r_sigma"]}, key=float)
     head = ["stage", "official start", "states"] + [f"R_{s}" for s in sigmas]
-    head += [f"AUC[0,{metrics['auc_upper']:g}]", "gain vs prev", "gain vs base", "clean held"]
+    head += [f"AUC[0,{metrics['auc_upper']:g}]", "gain vs prev", "gain vs base (95% CI)"]
+    head += ["clean held"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in stages:
         m = per[s]
         cells = [s, _pct(m["official_start"]), str(m["states"])]
         cells += [_pct(m["r_sigma"].get(sig)) for sig in sigmas]
         cells.append(f"{m['auc']:.3f}" if "auc" in m else "n/a")
-        cells += [_signed(m.get("auc_gain_prev")), _signed(m.get("auc_gain_base"))]
+        gain = _signed(m.get("auc_gain_base"))
+        ci = m.get("auc_gain_ci")
+        if ci and ci.get("n"):
+            gain += f" [{ci['low']:+.3f}, {ci['high']:+.3f}]"
+        cells += [_signed(m.get("auc_gain_prev")), gain]
         held = m.get("clean_held")
         cells.append("—" if s == stages[0] else ("yes" if held else "no"))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
+def _boot(d: dict | None) -> str:
+    if not d or d.get("low") is None or math.isnan(d["low"]):
+        return "n/a"
+    return f"[{100 * d['low']:.1f}, {100 * d['high']:.1f}]"
+
+
+def _pp(d: dict) -> str:
+    return f"{100 * d['estimate']:+.1f} pp {_boot(d)}"
+
+
 def ci_table(metrics: dict, stage: str) -> list[str]:
-    """R_sigma with Wilson intervals and the scale audit for one stage."""
+    """R_sigma with Wilson and clustered intervals, and the scale audit, for one stage."""
     m = metrics["per_stage"][stage]
+    boot = m.get("bootstrap", {}).get("per_sigma", {})
     lines = [
-        "| sigma | R_sigma | Wilson 95% | mean arm-qpos L2 | mean EEF shift (m) | errors |",
-        "|---|---|---|---|---|---|",
+        "| sigma | R_sigma | Wilson 95% | state-clustered 95% | task-clustered 95% "
+        "| mean arm-qpos L2 (rad) | mean EEF shift (m) | errors |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for sig, d in m["r_sigma"].items():
-        sc = m["scale"][sig]
+        sc, b = m["scale"][sig], boot.get(sig, {})
         lines.append(
-            f"| {sig} | {_pct(d)} | {_ci(d)} | {sc['mean_qpos_l2']:.4f} | "
+            f"| {sig} | {_pct(d)} | {_ci(d)} | {_boot(b.get('state_clustered'))} | "
+            f"{_boot(b.get('task_clustered'))} | {sc['mean_qpos_l2']:.4f} | "
             f"{sc['mean_eef_shift']:.4f} | {d['errors']} |"
         )
+    n_tasks = len(m.get("per_task", {}).get("per_task", {}))
+    if n_tasks == 1:
+        lines += ["", "One task: task-clustered intervals are degenerate (zero width)."]
+    return lines
+
+
+def deltas_table(metrics: dict, stage: str) -> list[str]:
+    """Paired deltas: adjacent sigmas (state pairs) and clean -> sigma (task-clustered)."""
+    b = metrics["per_stage"][stage].get("bootstrap")
+    if not b:
+        return []
+    lines = ["| comparison | paired drop, 95% CI | unpaired |", "|---|---|---|"]
+    for key, d in b["adjacent"].items():
+        lines.append(
+            f"| R_{key.replace('->', ' - R_')} (state pairs) | {_pp(d['paired'])} | "
+            f"{d['unpaired']} |"
+        )
+    single_task = len(metrics["per_stage"][stage].get("per_task", {}).get("per_task", {})) == 1
+    for key, d in {} if single_task else b["from_clean"].items():
+        lines.append(
+            f"| R_{key.replace('->', ' - R_')} task-equal (task-clustered) | "
+            f"{_pp(d['task_equal'])} | {d['unpaired']} |"
+        )
+        lines.append(
+            f"| R_{key.replace('->', ' - R_')} state-weighted (task-clustered) | "
+            f"{_pp(d['pooled'])} | {d['unpaired']} |"
+        )
+    return lines
+
+
+def bounds_table(metrics: dict, stage: str) -> list[str]:
+    """Excluded-state bounds (CREST Table IV) over the full candidate denominator."""
+    eb = metrics["per_stage"][stage].get("excluded_bounds")
+    if not eb:
+        return []
+    lines = ["| sigma | conditional | excluded = fail | excluded = success |", "|---|---|---|---|"]
+    for sig, d in eb.items():
+        r = metrics["per_stage"][stage]["r_sigma"][sig]
+        n_cand = r["n"] + d["excluded"]
+        lines.append(
+            f"| {sig} | {_pct(r)} | {r['k']}/{n_cand} ({100 * d['pessimistic']:.1f}%) | "
+            f"{r['k'] + d['excluded']}/{n_cand} ({100 * d['optimistic']:.1f}%) |"
+        )
+    return lines
+
+
+def task_table(metrics: dict, stage: str) -> list[str]:
+    """Per-task AUC over the full grid, most fragile first (CREST Table IX)."""
+    pt = metrics["per_stage"][stage].get("per_task")
+    if not pt:
+        return []
+    lines = [f"| task | AUC[0, {pt['upper']:g}] | R_sigma by sigma |", "|---|---|---|"]
+    for task in pt["ranking"]:
+        d = pt["per_task"][task]
+        rates = ", ".join(f"{k}: {100 * v:.0f}%" for k, v in d["rates"].items())
+        lines.append(f"| {task} | {d['auc']:.3f} | {rates} |")
+    return lines
+
+
+def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
+    """CREST Table II: each lens, what it measured here, for the base stage."""
+    s0 = metrics["stages"][0]
+    m = metrics["per_stage"][s0]
+    cand, valid = info.get("candidates"), info.get("valid")
+    r0 = m["r_sigma"].get("0")
+    auc = f"{m['auc']:.3f}" if "auc" in m else "n/a"
+    rows = [
+        ("Official-start success", _pct(m["official_start"]), "policy weak on nominal starts"),
+        (
+            "Expert-suffix validity",
+            f"{valid}/{cand}" if cand else "n/a",
+            "states the demonstrator cannot complete",
+        ),
+        ("Clean CREST completion (matched)", _pct(r0), "trivial mid-trajectory failures"),
+        (
+            "Zero-action control",
+            f"{info.get('zero_terminal', 'n/a')}/{cand} terminal" if cand else "n/a",
+            "retained states already satisfying the predicate",
+        ),
+        (
+            f"Small-disturbance AUC [0, {metrics['auc_upper']:g}]",
+            auc,
+            "loss not visible from official-start or clean",
+        ),
+        ("Full-horizon control", "not run", "failures caused by too little suffix time"),
+        (
+            "Excluded-state bounds",
+            "see below" if m.get("excluded_bounds") else "n/a",
+            "dependence on the validity filter",
+        ),
+        ("Errors (excluded, counted)", str(m["errors"]), "crashes / numerical instability"),
+    ]
+    lines = ["| lens | measured (base stage) | rules out |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     return lines
 
 
@@ -79,6 +191,7 @@ def render_markdown(metrics: dict, info: dict) -> str:
         if key in info:
             out.append(f"- {key.replace('_', ' ')}: {info[key]}")
     out += ["", "## Stages", ""] + stage_table(metrics)
+    out += ["", "Gain CI: paired bootstrap over matched states (10,000 draws, percentile)."]
     out += ["", "R_sigma pools the noise seeds: n = states x seeds for sigma > 0.", ""]
     out += [
         f"AUC is the normalised trapezoid of R_sigma over [0, {metrics['auc_upper']:g}] "
@@ -86,11 +199,28 @@ def render_markdown(metrics: dict, info: dict) -> str:
         f"{100 * metrics['clean_tol']:g} points of the base stage.",
         "",
     ]
+    out += ["## Diagnostic panel", ""] + diagnostic_panel(metrics, info) + [""]
     for s in metrics["stages"]:
         out += [f"## Stage `{s}`", ""] + ci_table(metrics, s) + [""]
+        for title, table in (
+            ("Paired deltas", deltas_table(metrics, s)),
+            (
+                "Excluded-state bounds (candidates outside the matched set)",
+                bounds_table(metrics, s),
+            ),
+            (
+                "Per-task fragility (AUC over the full grid, most fragile first)",
+                task_table(metrics, s),
+            ),
+        ):
+            if table:
+                out += [f"### {title}", ""] + table + [""]
         if s in info.get("stage_times_s", {}):
             out += [f"Stage time: {info['stage_times_s'][s]:.0f} s", ""]
-    out += ["![R_sigma per stage](r_sigma.png)", ""]
+        if s in info.get("budgets", {}):
+            out += [f"Budget: {json.dumps(info['budgets'][s]['budget'], sort_keys=True)}", ""]
+    out += ["![R_sigma per stage](r_sigma.png)", "", "![AUC per stage](stages.png)", ""]
+    out += ["![Per-task AUC](per_task_auc.png)", ""]
     return "\n".join(out)
 
 
@@ -121,8 +251,61 @@ def plot_r_sigma(metrics: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_stages(metrics: dict, path: Path) -> None:
+    """AUC per stage with the paired gain interval shifted onto the base AUC."""
+    plt = _pyplot()
+    stages = [s for s in metrics["stages"] if "auc" in metrics["per_stage"][s]]
+    fig, ax = plt.subplots(figsize=(max(3.5, 1.2 * len(stages) + 2), 3.4))
+    aucs = [metrics["per_stage"][s]["auc"] for s in stages]
+    base = aucs[0] if aucs else 0.0
+    errs = [[0.0], [0.0]] if stages else [[], []]
+    for s in stages[1:]:
+        ci = metrics["per_stage"][s].get("auc_gain_ci") or {}
+        est = metrics["per_stage"][s]["auc"]
+        lo = base + ci.get("low", float("nan"))
+        hi = base + ci.get("high", float("nan"))
+        errs[0].append(max(0.0, est - lo) if not math.isnan(lo) else 0.0)
+        errs[1].append(max(0.0, hi - est) if not math.isnan(hi) else 0.0)
+    ax.bar(stages, aucs, yerr=errs, capsize=4, color="tab:blue", alpha=0.8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel(f"AUC over [0, {metrics['auc_upper']:g}]")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_per_task(metrics: dict, path: Path) -> None:
+    """Per-task AUC bars, one group per task, one bar per stage."""
+    plt = _pyplot()
+    stages = [s for s in metrics["stages"] if metrics["per_stage"][s].get("per_task")]
+    tasks = sorted({t for s in stages for t in metrics["per_stage"][s]["per_task"]["per_task"]})
+    fig, ax = plt.subplots(figsize=(max(3.5, 1.5 * len(tasks) + 2), 3.4))
+    width = 0.8 / max(1, len(stages))
+    for i, s in enumerate(stages):
+        pt = metrics["per_stage"][s]["per_task"]["per_task"]
+        xs = [j + i * width for j in range(len(tasks))]
+        ax.bar(xs, [pt.get(t, {}).get("auc", 0.0) for t in tasks], width, label=s)
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], tasks)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("AUC over the full grid")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def build_report(run_dir: str | Path) -> dict:
-    """Rebuild report.md, metrics.json and r_sigma.png of a run from its rows; returns metrics."""
+    """Rebuild report.md, metrics.json and the plots of a run from its rows; returns metrics."""
     run_dir = Path(run_dir)
     rows_path = run_dir / "rows.jsonl"
     if not rows_path.exists():
@@ -132,11 +315,19 @@ def build_report(run_dir: str | Path) -> dict:
     rows = read_rows(rows_path)
     stages = info.get("stages") or sorted({r["stage"] for r in rows})
     cfg = info.get("audit", {})
-    metrics = run_metrics(rows, stages, cfg.get("auc_upper", 0.03), cfg.get("clean_tol", 0.02))
+    metrics = run_metrics(
+        rows,
+        stages,
+        cfg.get("auc_upper", 0.03),
+        cfg.get("clean_tol", 0.02),
+        n_candidates=info.get("candidates"),
+    )
     metrics["wall_time_s"] = info.get("wall_time_s")
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     (run_dir / "report.md").write_text(render_markdown(metrics, info))
     plot_r_sigma(metrics, run_dir / "r_sigma.png")
+    plot_stages(metrics, run_dir / "stages.png")
+    plot_per_task(metrics, run_dir / "per_task_auc.png")
     return metrics
 
 

@@ -29,6 +29,20 @@ def test_smoke_experiment(tmp_path):
     rows = [json.loads(line) for line in (run_dir / "rows.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in rows} == {"0_base", "1_dart"}
     n_rows = len(rows)
+    # The report rebuilt from rows alone equals the one the run wrote.
+    written = {n: (run_dir / n).read_text() for n in ("report.md", "metrics.json")}
+    rebuilt = subprocess.run(
+        [sys.executable, "-m", "crest_train.audit.report", str(run_dir)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert rebuilt.returncode == 0, rebuilt.stderr[-2000:]
+    for name, text in written.items():
+        assert (run_dir / name).read_text() == text, name
+    for name in ("stages.png", "per_task_auc.png"):
+        assert (run_dir / name).stat().st_size > 1000, name
     # Rerunning in the same directory resumes: no rollout is redone or duplicated.
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
