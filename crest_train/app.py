@@ -16,6 +16,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
+
 from crest_train.config import Config
 
 
@@ -164,15 +166,18 @@ class Runner:
             subset_hash=self.plan.subset_hash,
             audit={"auc_upper": a.auc_upper, "clean_tol": a.clean_tol},
         )
-        (self.run_dir / "verified.json").write_text(
-            json.dumps(
-                [
-                    {**asdict(v), "phase": c.phase, "k": c.k}
-                    for c, v in zip(cands, verdicts, strict=True)
-                ],
-                indent=1,
-            )
-        )
+        arm = np.asarray(env0.arm_qpos_indices)
+        entries = [
+            {
+                **asdict(v),
+                "task": c.task,
+                "phase": c.phase,
+                "k": c.k,
+                "arm_qpos": c.state.flat[1 + arm].tolist(),
+            }
+            for c, v in zip(cands, verdicts, strict=True)
+        ]
+        (self.run_dir / "verified.json").write_text(json.dumps(entries, indent=1))
 
     def audit(self, stage: str, policy) -> None:
         """Official starts and the CREST grid for one stage's policy, as rows."""
@@ -218,12 +223,20 @@ class Runner:
             self.info["budgets"][name] = json.loads(budget_path.read_text())
         return name, policy
 
+    def oracle(self) -> None:
+        """The perturbed expert-suffix oracle on the audit set (policy-independent, once)."""
+        from crest_train.audit.auditor import run_oracle_suffix
+
+        demos = {d.name: d for d in self.audit_demos}
+        run_oracle_suffix(self.envs[0], self.plan, demos, self.writer, self.common, self.progress)
+
     def run(self) -> dict:
         """The whole loop; returns the metrics written to metrics.json."""
         from crest_train.audit.report import build_report
 
         t0 = time.time()
         self.setup()
+        self.oracle()
         policy = train_base(
             self.cfg, self.train_demos, self.run_dir / "checkpoints" / "0_base", self.progress
         )

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from crest_train.audit.candidates import Candidate
-from crest_train.audit.rollout import Job, run_jobs
+from crest_train.audit.rollout import Job, run_jobs, run_open_loop
 from crest_train.audit.rows import RowWriter, row_key
 from crest_train.audit.seeds import stable_seed
 from crest_train.envs.base import SimEnv, SimState
@@ -118,3 +118,48 @@ def run_and_record(
             written += writer.append(batch)
             batch = []
     return written + writer.append(batch)
+
+
+ORACLE_STAGE = "oracle"
+
+
+def oracle_suffix_jobs(plan: AuditPlan) -> list[Job]:
+    """The perturbed expert-suffix oracle for every (state, sigma, seed) of the plan.
+
+    Keys mirror :func:`audit_jobs` (stage ``oracle``, kind ``oracle_suffix``, policy
+    ``expert_suffix``), so oracle rows join policy rows on (state_id, sigma, seed_index).
+    """
+    jobs = []
+    for j in audit_jobs(plan, ORACLE_STAGE, "expert_suffix"):
+        key = {**j.key, "kind": "oracle_suffix"}
+        jobs.append(Job(key, j.start, j.family, j.sigma, j.noise_seed, j.horizon, j.meta))
+    return jobs
+
+
+def run_oracle_suffix(
+    env: SimEnv,
+    plan: AuditPlan,
+    demos: dict,
+    writer: RowWriter,
+    common: dict,
+    progress: bool = True,
+) -> int:
+    """Run the open-loop expert suffix from every perturbed audit state; returns rows written.
+
+    Args:
+        env: any env of the task (restored per job).
+        plan: the audit plan whose states, sigmas and seeds the oracle covers.
+        demos: demo name -> Demo (the suffix of a state is ``demo.actions[k:]``).
+        writer: the run's rows file; keys already written are skipped.
+        common: fields added to every row (code version, config hash).
+        progress: show a progress bar.
+    """
+    from tqdm.auto import tqdm
+
+    ks = {c.state_id: (c.demo, c.k) for c in plan.states}
+    todo = [j for j in oracle_suffix_jobs(plan) if not writer.has(row_key(j.key))]
+    rows = []
+    for j in tqdm(todo, desc="oracle suffix", disable=not progress, leave=False):
+        demo, k = ks[j.key["state_id"]]
+        rows.append({**run_open_loop(env, j, demos[demo].actions[k:]), **common})
+    return writer.append(rows)

@@ -14,10 +14,18 @@ import numpy as np
 from crest_train.audit.stats import (
     paired_bootstrap_diff,
     recovery_radius,
+    row_task,
     small_disturbance_auc,
+    task_clustered_paired_diff,
     wilson_interval,
 )
-from crest_train.audit.tables import bootstrap_table, excluded_state_bounds, per_task_auc
+from crest_train.audit.tables import (
+    bootstrap_table,
+    excluded_state_bounds,
+    per_task_auc,
+    recovery_given_oracle,
+    scale_audit,
+)
 
 
 def _rate(rows: Sequence[dict]) -> dict:
@@ -88,6 +96,8 @@ def stage_metrics(
     n_candidates: int | None = None,
     n_boot: int = 10_000,
     seed: int = 0,
+    oracle: Sequence[dict] = (),
+    expert_states: dict | None = None,
 ) -> dict:
     """Metrics of one stage's rows.
 
@@ -97,7 +107,9 @@ def stage_metrics(
         shift per sigma), ``auc``, ``gap`` (R_0 - R_upper), ``radius`` (alpha 0.8),
         ``bootstrap`` (state/task-clustered CIs, paired deltas: tables.bootstrap_table),
         ``per_task`` (AUC per task over the full grid, fragile first), ``excluded_bounds``
-        (per sigma, when ``n_candidates`` is given), ``errors``.
+        (per sigma, when ``n_candidates`` is given), ``oracle`` (Tables XI, XVII, when oracle
+        rows are given), ``scale_audit`` (with the manifold scale when ``expert_states``, a
+        (task, phase) -> (m, 7) arm-qpos mapping, is given), ``errors``.
     """
     official = [r for r in rows if r["kind"] == "official_start"]
     crest = [r for r in rows if r["kind"] == "crest"]
@@ -108,6 +120,9 @@ def stage_metrics(
         out["bootstrap"] = _jsonable(bootstrap_table(crest, n_boot=n_boot, seed=seed))
         if any(float(r["sigma"]) == 0.0 for r in crest):
             out["per_task"] = _jsonable(per_task_auc(crest, upper=None))
+        out["scale_audit"] = _jsonable(scale_audit(crest, expert_states))
+    if crest and oracle:
+        out["oracle"] = oracle_metrics(crest, oracle, seed)
     if n_candidates and crest:
         per_state_seed = {s: d for s, d in out["r_sigma"].items()}
         n_seeds = {s: max(1, d["n"] // max(1, out["states"])) for s, d in per_state_seed.items()}
@@ -117,6 +132,43 @@ def stage_metrics(
             if d["n"] <= n_candidates * n_seeds[s]
         }
     return out
+
+
+def oracle_metrics(crest: Sequence[dict], oracle: Sequence[dict], seed: int = 0) -> dict:
+    """Recovery split by the perturbed expert-suffix oracle, and oracle-conditioned drops.
+
+    Table XI: policy recovery where the oracle succeeds / fails. Table XVII: the clean-to-sigma
+    paired drop on oracle-recoverable (state, seed) pairs, with a task-clustered CI.
+    """
+    split = _jsonable(recovery_given_oracle(crest, oracle))
+    ok_oracle = {
+        (r["state_id"], float(r["sigma"]), r["seed_index"]): bool(r["success"])
+        for r in oracle
+        if r["status"] == "ok"
+    }
+    clean = {
+        r["state_id"]: float(bool(r["success"]))
+        for r in crest
+        if float(r["sigma"]) == 0.0 and r["status"] == "ok"
+    }
+    drops = {}
+    for sigma, rs in _by_sigma([r for r in crest if r["status"] == "ok"]).items():
+        if sigma == 0.0:
+            continue
+        keep = [
+            r
+            for r in rs
+            if ok_oracle.get((r["state_id"], sigma, r["seed_index"])) and r["state_id"] in clean
+        ]
+        if not keep:
+            continue
+        a = [clean[r["state_id"]] for r in keep]
+        b = [float(bool(r["success"])) for r in keep]
+        drops[f"{sigma:g}"] = task_clustered_paired_diff(
+            a, b, [row_task(r) for r in keep], seed=seed
+        )
+    rate = {f"{s:g}": _rate(rs) for s, rs in _by_sigma(oracle).items()}
+    return {"split": split, "recoverable_drop": drops, "oracle_rate": rate}
 
 
 def state_aucs(crest: Sequence[dict], upper: float) -> dict[str, float]:
@@ -159,6 +211,7 @@ def run_metrics(
     clean_tol: float = 0.02,
     n_candidates: int | None = None,
     n_boot: int = 10_000,
+    expert_states: dict | None = None,
 ) -> dict:
     """Metrics for every stage in order, with AUC gains and the fixed-clean-rate rule.
 
@@ -167,7 +220,13 @@ def run_metrics(
     |R_0 - R_0(base)| <= ``clean_tol`` (a fraction).
     """
     by_stage = {s: [r for r in rows if r["stage"] == s] for s in stages}
-    per = {s: stage_metrics(by_stage[s], auc_upper, n_candidates, n_boot) for s in stages}
+    oracle = [r for r in rows if r["kind"] == "oracle_suffix"]
+    per = {
+        s: stage_metrics(
+            by_stage[s], auc_upper, n_candidates, n_boot, oracle=oracle, expert_states=expert_states
+        )
+        for s in stages
+    }
     crest = {s: [r for r in by_stage[s] if r["kind"] == "crest"] for s in stages}
     base = per[stages[0]] if stages else None
     prev = None

@@ -142,6 +142,22 @@ def task_table(metrics: dict, stage: str) -> list[str]:
     return lines
 
 
+def core_table(metrics: dict, info: dict) -> list[str]:
+    """CREST Table I for the base stage: the lenses with their counts."""
+    m = metrics["per_stage"][metrics["stages"][0]]
+    cand, valid = info.get("candidates"), info.get("valid")
+    lines = ["| lens | measurement | result |", "|---|---|---|"]
+    lines.append(f"| Official start | base policy | {_pct(m['official_start'])} |")
+    if cand:
+        lines.append(f"| Validity | expert suffix | {valid}/{cand} ({100 * valid / cand:.1f}%) |")
+        zt = info.get("zero_terminal", 0)
+        lines.append(f"| Sanity | zero-action terminal | {zt}/{cand} ({100 * zt / cand:.1f}%) |")
+    for sig, d in m["r_sigma"].items():
+        label = "Matched clean" if sig == "0" else f"Joint sigma = {sig}"
+        lines.append(f"| {label} | {m['states']} states | {_pct(d)} |")
+    return lines
+
+
 def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
     """CREST Table II: each lens, what it measured here, for the base stage."""
     s0 = metrics["stages"][0]
@@ -199,6 +215,7 @@ def render_markdown(metrics: dict, info: dict) -> str:
         f"{100 * metrics['clean_tol']:g} points of the base stage.",
         "",
     ]
+    out += ["## Core audit (base stage)", ""] + core_table(metrics, info) + [""]
     out += ["## Diagnostic panel", ""] + diagnostic_panel(metrics, info) + [""]
     for s in metrics["stages"]:
         out += [f"## Stage `{s}`", ""] + ci_table(metrics, s) + [""]
@@ -212,6 +229,8 @@ def render_markdown(metrics: dict, info: dict) -> str:
                 "Per-task fragility (AUC over the full grid, most fragile first)",
                 task_table(metrics, s),
             ),
+            ("Oracle-conditioned recovery", oracle_table(metrics, s)),
+            ("Scale audit", scale_table(metrics, s)),
         ):
             if table:
                 out += [f"### {title}", ""] + table + [""]
@@ -304,6 +323,59 @@ def plot_per_task(metrics: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def expert_states(path: Path) -> dict | None:
+    """(task, phase) -> (m, 7) arm qpos (rad) of the verified audit states, for the scale audit."""
+    if not path.exists():
+        return None
+    groups: dict = {}
+    for e in json.loads(path.read_text()):
+        if e.get("valid") and not e.get("zero_terminal") and "arm_qpos" in e:
+            groups.setdefault((e.get("task", ""), e["phase"]), []).append(e["arm_qpos"])
+    return groups or None
+
+
+def oracle_table(metrics: dict, stage: str) -> list[str]:
+    """Policy recovery split by the open-loop expert-suffix oracle (Tables XI, XVII)."""
+    o = metrics["per_stage"][stage].get("oracle")
+    if not o:
+        return []
+    lines = [
+        "| sigma | oracle (perturbed expert suffix) | policy where oracle succeeds "
+        "| policy where oracle fails | clean -> sigma drop on oracle-recoverable, task-clustered |",
+        "|---|---|---|---|---|",
+    ]
+    for sig, d in o["split"].items():
+        drop = o["recoverable_drop"].get(sig)
+        lines.append(
+            f"| {sig} | {_pct(o['oracle_rate'].get(sig))} | {_count(d['oracle_success'])} | "
+            f"{_count(d['oracle_failure'])} | {_pp(drop) if drop else 'n/a'} |"
+        )
+    return lines
+
+
+def _count(d: dict) -> str:
+    return "n/a" if not d["n"] else f"{d['k']}/{d['n']} ({100 * d['rate']:.1f}%)"
+
+
+def scale_table(metrics: dict, stage: str) -> list[str]:
+    """The scale audit: sigma's measured shift vs the expert-state manifold (Table IV)."""
+    sa = metrics["per_stage"][stage].get("scale_audit")
+    if not sa or sa.get("median_nn") is None:
+        return []
+    lines = [
+        f"Median same-task same-phase nearest-neighbour distance among verified expert states: "
+        f"{sa['median_nn']:.3f} rad (arm qpos L2).",
+        "",
+        "| sigma | mean arm-qpos L2 (rad) | mean EEF shift (m) | % of manifold scale |",
+        "|---|---|---|---|",
+    ]
+    for sig, d in sa["per_sigma"].items():
+        frac = d.get("manifold_fraction")
+        pct = "n/a" if frac is None or math.isnan(frac) else f"{100 * frac:.0f}%"
+        lines.append(f"| {sig} | {d['mean_qpos_l2']:.4f} | {d['mean_eef_shift']:.4f} | {pct} |")
+    return lines
+
+
 def build_report(run_dir: str | Path) -> dict:
     """Rebuild report.md, metrics.json and the plots of a run from its rows; returns metrics."""
     run_dir = Path(run_dir)
@@ -313,7 +385,9 @@ def build_report(run_dir: str | Path) -> dict:
     info_path = run_dir / "run_info.json"
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
     rows = read_rows(rows_path)
-    stages = info.get("stages") or sorted({r["stage"] for r in rows})
+    stages = info.get("stages") or sorted(
+        {r["stage"] for r in rows if r["kind"] != "oracle_suffix"}
+    )
     cfg = info.get("audit", {})
     metrics = run_metrics(
         rows,
@@ -321,6 +395,7 @@ def build_report(run_dir: str | Path) -> dict:
         cfg.get("auc_upper", 0.03),
         cfg.get("clean_tol", 0.02),
         n_candidates=info.get("candidates"),
+        expert_states=expert_states(run_dir / "verified.json"),
     )
     metrics["wall_time_s"] = info.get("wall_time_s")
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))

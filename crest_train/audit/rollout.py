@@ -129,3 +129,29 @@ def run_jobs(
         bar.update(len(chunk))
         yield from outs
     bar.close()
+
+
+def run_open_loop(env: SimEnv, job: Job, actions: np.ndarray) -> dict:
+    """Restore, perturb, then execute ``actions`` open loop (the perturbed expert-suffix oracle).
+
+    Same outcome fields and success/error semantics as :func:`run_batch`; the horizon is
+    ``len(actions)``.
+    """
+    out = {**job.key, **job.meta, "noise_seed": job.noise_seed, "horizon": len(actions)}
+    out.update(success=False, steps=0, status="ok", error="")
+    try:
+        _, measures = _start(env, job)
+        out.update(measures)
+        out["success"] = bool(env.success())
+        for t, action in enumerate(actions):
+            if out["success"]:
+                break
+            env.step(action)
+            out["steps"] = t + 1
+            reason = _unstable(env)
+            if reason:
+                raise FloatingPointError(reason)
+            out["success"] = bool(env.success())
+    except Exception as exc:
+        out.update(status="error", error=f"{type(exc).__name__}: {exc}", success=False)
+    return out

@@ -103,3 +103,43 @@ def test_report_cli_missing_rows(tmp_path, capsys):
 
     assert main([str(tmp_path)]) == 2
     assert "rows.jsonl: no rows" in capsys.readouterr().err
+
+
+def test_oracle_metrics_hand_computed():
+    from crest_train.audit.metrics import oracle_metrics
+
+    def row(sid, sigma, ok, kind="crest", seed=0):
+        return dict(
+            stage="s",
+            kind=kind,
+            split="audit",
+            state_id=sid,
+            task="lift",
+            family="robot_joint",
+            sigma=sigma,
+            seed_index=seed,
+            policy_id="p",
+            success=ok,
+            status="ok",
+        )
+
+    # 4 states, clean all succeed; at 0.03 the policy succeeds on s0, s1; oracle on s0, s2, s3.
+    crest = [row(f"s{i}", 0.0, True) for i in range(4)]
+    crest += [row(f"s{i}", 0.03, i < 2) for i in range(4)]
+    oracle = [row(f"s{i}", 0.03, i in (0, 2, 3), kind="oracle_suffix") for i in range(4)]
+    m = oracle_metrics(crest, oracle)
+    split = m["split"]["0.03"]
+    assert (split["oracle_success"]["k"], split["oracle_success"]["n"]) == (1, 3)  # s0 of s0,s2,s3
+    assert (split["oracle_failure"]["k"], split["oracle_failure"]["n"]) == (1, 1)  # s1
+    # drop on oracle-recoverable pairs: clean 3/3 - policy 1/3 = 2/3
+    assert m["recoverable_drop"]["0.03"]["estimate"] == pytest.approx(2 / 3)
+    assert m["oracle_rate"]["0.03"]["k"] == 3
+
+
+def test_auc_gain_ci_identical_stages_is_zero_width():
+    from crest_train.audit.metrics import auc_gain_ci
+
+    rows = _rows("a", {0.0: 18, 0.01: 15, 0.03: 10}, 20)
+    crest = [r for r in rows if r["kind"] == "crest"]
+    ci = auc_gain_ci(crest, crest, 0.03)
+    assert (ci["estimate"], ci["low"], ci["high"], ci["n"]) == (0.0, 0.0, 0.0, 20)
