@@ -223,6 +223,22 @@ class Runner:
             self.info["budgets"][name] = json.loads(budget_path.read_text())
         return name, policy
 
+    def base_policy(self):
+        """The stage-0 policy: a checkpoint, BC on the train demos, or a control/remote one."""
+        from crest_train.policies import load_policy, make_policy
+
+        p = self.cfg.policy
+        if p.checkpoint:
+            return load_policy(p.checkpoint)
+        if p.trainable:
+            ckpt = self.run_dir / "checkpoints" / "0_base"
+            return train_base(self.cfg, self.train_demos, ckpt, self.progress)
+        if p.type == "expert":
+            return make_policy("expert", envs=self.envs)
+        if p.type in ("remote", "openvla_oft_remote"):
+            return make_policy(p.type, url=p.url, instruction=p.instruction, n_envs=len(self.envs))
+        return make_policy(p.type)
+
     def oracle(self) -> None:
         """The perturbed expert-suffix oracle on the audit set (policy-independent, once)."""
         from crest_train.audit.auditor import run_oracle_suffix
@@ -237,9 +253,7 @@ class Runner:
         t0 = time.time()
         self.setup()
         self.oracle()
-        policy = train_base(
-            self.cfg, self.train_demos, self.run_dir / "checkpoints" / "0_base", self.progress
-        )
+        policy = self.base_policy()
         self._timed("0_base", lambda: self.audit("0_base", policy), t0)
         for i in range(1, self.cfg.stages + 1):
             ts = time.time()

@@ -50,20 +50,46 @@ class DemoConfig:
 
 @dataclass
 class PolicyConfig:
-    """The policy: a LeRobot type built offline and trained by BC on the train demos."""
+    """The policy under audit.
+
+    A LeRobot type (``crest_mlp``, ``act``, ``diffusion``) is trained by BC on the train demos,
+    or loaded from ``checkpoint`` (a ``save_pretrained`` directory). Control and remote
+    policies (``zero``, ``expert``, ``remote``, ``openvla_oft_remote``) are audited as they are;
+    the remote ones talk to ``url``.
+    """
 
     type: str = "crest_mlp"
     bc_steps: int = 3000
     batch_size: int = 256
     lr: float | None = None
     overrides: dict = field(default_factory=dict)
+    checkpoint: str | None = None
+    url: str | None = None
+    instruction: str = ""
 
     def __post_init__(self) -> None:
-        from crest_train.policies import trainable_policies
+        from pathlib import Path
 
-        _check_name("policy", self.type, trainable_policies())
+        from crest_train.policies import known_policies
+
+        _check_name("policy", self.type, known_policies())
         _check(self.bc_steps >= 1, "policy.bc_steps", f"must be >= 1, got {self.bc_steps}")
         _check(self.batch_size >= 1, "policy.batch_size", f"must be >= 1, got {self.batch_size}")
+        if self.checkpoint is not None:
+            _check(
+                Path(self.checkpoint).is_dir(),
+                "policy.checkpoint",
+                f"no checkpoint directory at '{self.checkpoint}'",
+            )
+        if self.type in ("remote", "openvla_oft_remote"):
+            _check(bool(self.url), "policy.url", f"policy '{self.type}' needs policy.url")
+
+    @property
+    def trainable(self) -> bool:
+        """Whether BC / fine-tuning stages can train this policy."""
+        from crest_train.policies import trainable_policies
+
+        return self.type in trainable_policies()
 
 
 @dataclass
@@ -184,6 +210,11 @@ class Config:
 
     def __post_init__(self) -> None:
         _check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+        _check(
+            self.stages == 0 or self.policy.trainable,
+            "stages",
+            f"policy '{self.policy.type}' cannot be trained; use stages=0 (audit only)",
+        )
 
 
 def register_configs() -> None:

@@ -23,7 +23,8 @@ def _compose(overrides):
 )
 def test_every_config_file_composes(group, name):
     override = f"+experiment={name}" if group == "experiment" else f"{group}={name}"
-    cfg = to_config(_compose([override]))
+    untrainable = group == "policy" and name in ("zero", "expert", "remote", "openvla_oft_remote")
+    cfg = to_config(_compose([override] + (["stages=0"] if untrainable else [])))
     assert isinstance(cfg, Config)
 
 
@@ -38,7 +39,7 @@ def test_experiment_presets_differ():
     "override,message",
     [
         ("algo.name=foo", "unknown algo 'foo'; known: dart"),
-        ("task.name=foo", "unknown task 'foo'; known: lift"),
+        ("task.name=foo", "unknown task 'foo'; known: .*lift"),
         ("audit.family=foo", "unknown audit.family 'foo'; known: robot_joint"),
         ("policy.type=foo", "unknown policy 'foo'; known:"),
         ("audit.sigmas=[0.01,0.1]", "audit.sigmas: must contain audit.auc_upper=0.03"),

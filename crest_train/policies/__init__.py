@@ -52,10 +52,34 @@ def _lerobot_factory(policy_type: str) -> Callable[..., Policy]:
     return build
 
 
+def _expert(**kwargs: Any) -> Policy:
+    """The task's scripted expert bound to ``envs=`` (``task=`` defaults to the envs' task)."""
+    from crest_train.policies.expert_policy import make_expert_policy
+
+    return make_expert_policy(**kwargs)
+
+
+def _openvla_oft_remote(**kwargs: Any) -> Policy:
+    """Client of an OpenVLA-OFT ``/act`` server (``url=``, ``instruction=``, LIBERO convention)."""
+    from crest_train.policies.remote import OpenVLAOFTRemotePolicy
+
+    return OpenVLAOFTRemotePolicy(**kwargs)
+
+
+def _remote(**kwargs: Any) -> Policy:
+    """Client of a ``crest_train.policies.serve`` server (``url=``, raw convention)."""
+    from crest_train.policies.remote import RemotePolicy
+
+    return RemotePolicy(**kwargs)
+
+
 POLICIES: dict[str, Callable[..., Policy]] = {
     "act": _lerobot_factory("act"),
     "crest_mlp": _lerobot_factory("crest_mlp"),
     "diffusion": _lerobot_factory("diffusion"),
+    "expert": _expert,
+    "openvla_oft_remote": _openvla_oft_remote,
+    "remote": _remote,
     "zero": ZeroPolicy,
 }
 
@@ -76,7 +100,10 @@ def make_policy(name: str, **kwargs: Any) -> Policy:
     Args:
         name: ``act``, ``crest_mlp``, ``diffusion`` (LeRobot types, built offline from
             ``data=`` a BC data dict or LeRobot dataset stats; further kwargs override the
-            preset config, plus ``seed`` and ``device``) or ``zero`` (``action_dim=7``).
+            preset config, plus ``seed`` and ``device``), ``zero`` (``action_dim=7``),
+            ``expert`` (``envs=``, ``task=``: the privileged scripted expert),
+            ``openvla_oft_remote`` (``url=``, ``instruction=``: an OpenVLA-OFT server) or
+            ``remote`` (``url=``: a ``crest_train.policies.serve`` server).
         **kwargs: Passed to the policy's factory.
 
     Raises:

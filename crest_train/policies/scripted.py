@@ -15,18 +15,34 @@ from crest_train.policies.base import ObservationBatch
 
 
 class ScriptedPolicy:
-    """``act`` returns ``expert.action(envs[i])`` for each row i of the batch."""
+    """``act`` returns ``expert.action(envs[i])`` for each row i of the batch.
 
-    def __init__(self, make_expert: Callable[[], object], envs: Sequence[SimEnv]):
+    Args:
+        make_expert: Zero-argument factory of an expert (``reset()``, ``action(env) -> (7,)``).
+        envs: The envs the rollout loop steps, in batch-row order.
+        policy_id: Recorded in rows (``scripted`` unless told otherwise).
+    """
+
+    def __init__(
+        self,
+        make_expert: Callable[[], object],
+        envs: Sequence[SimEnv],
+        policy_id: str = "scripted",
+    ):
         self.envs = envs
         self._make_expert = make_expert
         self.experts = [make_expert() for _ in envs]
-        self.policy_id = "scripted"
+        self.policy_id = policy_id
 
     def reset(self, n_envs: int = 1) -> None:
         """Fresh expert state for every env."""
         for e in self.experts:
             e.reset()
+
+    def reset_envs(self, env_ids) -> None:
+        """Fresh expert state for some envs only."""
+        for i in np.asarray(env_ids, dtype=int).reshape(-1):
+            self.experts[i].reset()
 
     def act(self, obs: ObservationBatch) -> np.ndarray:
         """(B, 7) expert actions; B must not exceed the number of bound envs."""

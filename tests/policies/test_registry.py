@@ -10,7 +10,10 @@ from crest_train.policies import Policy, ZeroPolicy, make_policy
 def test_unknown_policy_lists_known_names():
     with pytest.raises(ValueError) as err:
         make_policy("foo")
-    assert str(err.value) == "unknown policy 'foo'; known: act, crest_mlp, diffusion, zero"
+    assert (
+        str(err.value)
+        == "unknown policy 'foo'; known: act, crest_mlp, diffusion, expert, openvla_oft_remote, remote, zero"
+    )
 
 
 def test_zero_policy_returns_zeros():

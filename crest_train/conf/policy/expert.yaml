@@ -1,0 +1,4 @@
+# Control policy 'expert', audited as it is (use stages=0).
+defaults:
+  - policy_schema
+type: expert

@@ -1,0 +1,4 @@
+# Control policy 'zero', audited as it is (use stages=0).
+defaults:
+  - policy_schema
+type: zero

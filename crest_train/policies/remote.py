@@ -1,0 +1,441 @@
+"""Policies served over HTTP: the OpenVLA-OFT ``/act`` protocol and our own server's variant.
+
+Wire protocol (OpenVLA-OFT ``vla-scripts/deploy.py``): ``POST {url}/act`` with a JSON body in
+which numpy arrays are encoded by ``json_numpy`` (``{"__numpy__": base64, "dtype", "shape"}``);
+the answer is a JSON (json_numpy) action chunk, a list of K arrays (A,) or one (K, A) array, or
+the JSON string ``"error"`` when the server's inference raised.
+
+Two conventions share the HTTP, retry and chunk-queue code (``RemotePolicy``):
+
+* ``"libero"`` (``OpenVLAOFTRemotePolicy``, for a real OpenVLA-OFT server). The body is what
+  OpenVLA-OFT's LIBERO eval builds (``run_libero_eval.prepare_observation``): ``full_image`` and
+  ``wrist_image`` (HWC uint8, rotated 180 degrees as ``libero_utils.get_libero_image`` does),
+  ``state`` = EEF position (3, metres), EEF axis-angle (3, radians; robosuite's
+  ``quat2axisangle``), gripper qpos (2) as float64 (8,), and ``instruction``. Each returned action
+  goes through ``process_action``: gripper mapped from [0, 1] to [-1, 1] and binarised
+  (``normalize_gripper_action(binarize=True)``), then its sign flipped
+  (``invert_gripper_action``: the RLDS loader stores 0 = close, robosuite wants +1 = close).
+* ``"raw"`` (``RemotePolicy``, for ``crest_train.policies.serve``). The body holds every
+  ``observation.*`` array of one env as sent, plus ``instruction``, ``session`` and ``reset``;
+  the answer's actions are executed unchanged.
+
+Each env has its own queue; a chunk is executed open-loop and the server is asked again only
+when that env's queue is empty (OpenVLA-OFT's ``action_queue``). ``reset(n)`` / ``reset_envs(ids)``
+clear queues; in the raw convention the next request of a reset env carries ``reset: true`` so
+the server clears that session's state.
+
+State-only deployments: this project's envs render no cameras. Observation dicts may carry
+``observation.images.agentview`` / ``observation.images.wrist`` (B, H, W, 3) uint8; when they do
+not, the LIBERO convention sends black 224x224x3 images (a warning says so once). An OpenVLA-OFT
+model then acts blind: useful to exercise the protocol, not to measure the VLA.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+import warnings
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from crest_train.policies.base import ObservationBatch
+
+STATE_KEY = "observation.state"
+AGENTVIEW_KEY = "observation.images.agentview"
+WRIST_KEY = "observation.images.wrist"
+OFT_IMAGE_SIZE = 224
+"""Side of the square images OpenVLA-OFT's processor expects (pixels)."""
+CONVENTIONS = ("libero", "raw")
+
+
+class RemotePolicyError(RuntimeError):
+    """A policy server could not be reached or did not give usable actions (one-line message)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# LIBERO conventions (pure functions; unit-tested)
+
+
+def rotate_180(image: np.ndarray) -> np.ndarray:
+    """An HWC image turned by 180 degrees (``img[::-1, ::-1]``), as LIBERO's eval feeds OFT."""
+    return np.ascontiguousarray(np.asarray(image)[::-1, ::-1])
+
+
+def quat2axisangle(quat: np.ndarray) -> np.ndarray:
+    """Axis-angle (x, y, z) * angle, radians, of quaternions (..., 4) in (x, y, z, w) order.
+
+    robosuite's ``transform_utils.quat2axisangle`` (which OpenVLA-OFT copies), vectorised: ``w``
+    is clipped to [-1, 1]; the angle is ``2 acos(w)`` in [0, 2 pi] (no sign canonicalisation, as
+    in the original); a zero rotation gives zeros.
+
+    Args:
+        quat: float (..., 4), unit quaternions xyzw.
+
+    Returns:
+        float64 (..., 3).
+    """
+    quat = np.asarray(quat, dtype=np.float64)
+    w = np.clip(quat[..., 3], -1.0, 1.0)
+    den = np.sqrt(1.0 - w * w)
+    safe = np.where(den > 0.0, den, 1.0)
+    out = quat[..., :3] * (2.0 * np.arccos(w) / safe)[..., None]
+    return np.where((den > 0.0)[..., None], out, 0.0)
+
+
+def libero_state(state: np.ndarray) -> np.ndarray:
+    """OpenVLA-OFT's 8-D LIBERO proprio from ``observation.state`` rows.
+
+    Args:
+        state: float (..., >= 9): EEF position (3, metres), EEF quaternion xyzw (4), gripper
+            finger qpos (2, metres), the layout of ``envs.tasks.ROBOT_STATE_KEYS``.
+
+    Returns:
+        float64 (..., 8): position (3), axis-angle (3, radians), gripper qpos (2).
+    """
+    state = np.asarray(state, dtype=np.float64)
+    if state.shape[-1] < 9:
+        raise ValueError(
+            f"{STATE_KEY} needs >= 9 values (pos, quat xyzw, 2 gripper), got {state.shape}"
+        )
+    return np.concatenate(
+        [state[..., :3], quat2axisangle(state[..., 3:7]), state[..., 7:9]], axis=-1
+    )
+
+
+def libero_gripper_to_env(actions: np.ndarray, binarize: bool = True) -> np.ndarray:
+    """OpenVLA-OFT's ``process_action``: gripper [0, 1] -> [-1, 1] (binarised), then inverted.
+
+    Args:
+        actions: float (..., A), gripper command last; OFT's 0 = close, 1 = open.
+        binarize: Snap the gripper to its sign (-1, 0 or +1) as OFT's LIBERO eval does.
+
+    Returns:
+        float32 (..., A) copy with robosuite's gripper convention (-1 open, +1 close).
+    """
+    out = np.array(actions, dtype=np.float32, copy=True)
+    g = 2.0 * out[..., -1] - 1.0
+    if binarize:
+        g = np.sign(g)
+    out[..., -1] = -g
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# HTTP
+
+
+class ActClient:
+    """``POST {url}/act`` with json_numpy bodies, time-outs and bounded retries with backoff.
+
+    Connection errors, time-outs and 5xx answers are retried (``tries`` attempts in all, sleeping
+    ``backoff_s * 2**k`` between them); 4xx answers and the ``"error"`` answer are not.
+
+    Args:
+        url: Server root, e.g. ``http://127.0.0.1:8777`` (a trailing ``/act`` is accepted).
+        timeout_s: Per-request time-out (connect, read, write), seconds.
+        tries: Attempts per request (>= 1).
+        backoff_s: First sleep between attempts, seconds; doubles each retry.
+        token: Sent as ``Authorization: Bearer <token>`` when given.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        timeout_s: float = 30.0,
+        tries: int = 3,
+        backoff_s: float = 0.5,
+        token: str | None = None,
+    ):
+        import httpx
+
+        if tries < 1:
+            raise ValueError(f"tries: must be >= 1, got {tries}")
+        url = url.rstrip("/")
+        self.url = url[: -len("/act")] if url.endswith("/act") else url
+        self.tries = tries
+        self.backoff_s = backoff_s
+        headers = {"Content-Type": "application/json"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self._http = httpx.Client(timeout=timeout_s, headers=headers)
+
+    def close(self) -> None:
+        """Close the connection pool."""
+        self._http.close()
+
+    def post(self, route: str, body: dict[str, Any]) -> Any:
+        """The decoded JSON answer of ``POST {url}{route}``.
+
+        Raises:
+            RemotePolicyError: unreachable after ``tries`` attempts, a 4xx answer, a body that
+                is not JSON, or the answer ``"error"``.
+        """
+        import json_numpy
+
+        data = json_numpy.dumps(body)
+        reply = self._request("POST", route, content=data)
+        try:
+            out = json_numpy.loads(reply.text)
+        except ValueError as exc:
+            raise RemotePolicyError(
+                f"server at {self.url} sent a body that is not JSON for {route}: {exc}"
+            ) from None
+        if isinstance(out, str) and out == "error":
+            raise RemotePolicyError(f"server at {self.url} answered 'error' for {route}")
+        return out
+
+    def get(self, route: str) -> Any:
+        """The decoded JSON answer of ``GET {url}{route}`` (same retries and errors as ``post``)."""
+        import json_numpy
+
+        return json_numpy.loads(self._request("GET", route).text)
+
+    def _request(self, method: str, route: str, **kwargs: Any):
+        import httpx
+
+        reason = ""
+        for attempt in range(self.tries):
+            if attempt:
+                time.sleep(self.backoff_s * 2 ** (attempt - 1))
+            try:
+                reply = self._http.request(method, self.url + route, **kwargs)
+            except httpx.TransportError as exc:
+                reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                continue
+            if reply.status_code >= 500:
+                reason = f"HTTP {reply.status_code}: {_one_line(reply.text)}"
+                continue
+            if reply.status_code >= 400:
+                raise RemotePolicyError(
+                    f"server at {self.url} refused {route}: HTTP {reply.status_code}: "
+                    f"{_one_line(reply.text)}"
+                )
+            return reply
+        raise RemotePolicyError(
+            f"server at {self.url} unreachable after {self.tries} tries: {reason}"
+        )
+
+
+def _one_line(text: str, limit: int = 200) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def as_chunk(answer: Any, action_dim: int) -> np.ndarray:
+    """A server answer (list of K arrays (A,), or (K, A), or one (A,)) as float32 (K, A).
+
+    Raises:
+        RemotePolicyError: not numeric, empty, not finite or not ``action_dim`` wide.
+    """
+    try:
+        chunk = np.asarray(answer, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise RemotePolicyError(
+            f"server answer is not an action chunk: {_one_line(repr(answer))}"
+        ) from None
+    if chunk.ndim == 1:
+        chunk = chunk[None]
+    if chunk.ndim != 2 or chunk.shape[0] == 0 or chunk.shape[1] != action_dim:
+        raise RemotePolicyError(
+            f"expected a (K, {action_dim}) action chunk, got shape {chunk.shape}"
+        )
+    if not np.all(np.isfinite(chunk)):
+        raise RemotePolicyError("server answered non-finite actions")
+    return chunk
+
+
+# ---------------------------------------------------------------------------------------------
+# the policy
+
+
+class RemotePolicy:
+    """A batched Policy whose chunks come from an ``/act`` server, one request per env.
+
+    Args:
+        url: Server root (``http://host:port``).
+        convention: ``"raw"`` (our server: observation arrays in, raw actions out) or
+            ``"libero"`` (OpenVLA-OFT: images + 8-D state in, LIBERO gripper conventions out).
+        instruction: Task language sent with every request (OFT prompts with it).
+        n_envs: Initial number of parallel envs (``reset(n)`` changes it).
+        timeout_s: Per-request time-out, seconds.
+        tries: Attempts per request on connection errors / time-outs / 5xx.
+        backoff_s: First sleep between attempts, seconds (doubles each retry).
+        token: Bearer token for servers that require one.
+        max_workers: Requests in flight at once when several envs need chunks (1: sequential).
+        action_dim: Width of the actions the server must return.
+        binarize_gripper: LIBERO convention: snap the gripper to +-1 (as OFT's eval does).
+        sessions: Send ``session`` / ``reset`` fields (default: on for ``raw``, off for
+            ``libero`` so the body is exactly OFT's).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        convention: str = "raw",
+        instruction: str = "",
+        n_envs: int = 1,
+        timeout_s: float = 30.0,
+        tries: int = 3,
+        backoff_s: float = 0.5,
+        token: str | None = None,
+        max_workers: int = 1,
+        action_dim: int = 7,
+        binarize_gripper: bool = True,
+        sessions: bool | None = None,
+    ):
+        if convention not in CONVENTIONS:
+            raise ValueError(f"convention: {convention!r} not in {CONVENTIONS}")
+        self.client = ActClient(
+            url, timeout_s=timeout_s, tries=tries, backoff_s=backoff_s, token=token
+        )
+        self.url = self.client.url
+        self.convention = convention
+        self.instruction = instruction
+        self.action_dim = action_dim
+        self.binarize_gripper = binarize_gripper
+        self.sessions = convention == "raw" if sessions is None else sessions
+        self.max_workers = max(1, int(max_workers))
+        self.requests = 0
+        """Requests answered so far (for tests and throughput accounting)."""
+        self._client_id = uuid.uuid4().hex[:12]
+        self._warned_blind = False
+        self.reset(n_envs)
+
+    @property
+    def policy_id(self) -> str:
+        """``remote@<url>`` (raw) or ``openvla_oft_remote@<url>`` (libero)."""
+        prefix = "openvla_oft_remote" if self.convention == "libero" else "remote"
+        return f"{prefix}@{self.url}"
+
+    def session_id(self, env: int) -> str:
+        """The server-side session of env ``env``: unique per client object and env index."""
+        return f"{self._client_id}/{env}"
+
+    def health(self) -> Any:
+        """The server's ``GET /health`` answer (our server: status and policy id)."""
+        return self.client.get("/health")
+
+    def close(self) -> None:
+        """Close the HTTP connection pool."""
+        self.client.close()
+
+    def __enter__(self) -> RemotePolicy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # episodes -----------------------------------------------------------------------------------
+
+    def reset(self, n_envs: int = 1) -> None:
+        """Start ``n_envs`` fresh episodes: empty every queue; next requests carry ``reset``."""
+        self.n_envs = n_envs
+        self._queues: list[deque] = [deque() for _ in range(n_envs)]
+        self._fresh = [True] * n_envs
+
+    def reset_envs(self, env_ids: list[int] | np.ndarray) -> None:
+        """Start fresh episodes in some envs only; the others keep their queues."""
+        for i in np.asarray(env_ids, dtype=int).reshape(-1):
+            self._queues[i].clear()
+            self._fresh[i] = True
+
+    # acting -------------------------------------------------------------------------------------
+
+    def act(self, obs: ObservationBatch) -> np.ndarray:
+        """One action per env; envs with an empty queue ask the server for a new chunk.
+
+        Args:
+            obs: Feature name -> (B, ...) arrays with B == ``n_envs``: ``observation.state``
+                (B, >= 9) float32 and, for ``raw``, whatever else the served policy reads;
+                optional images (B, H, W, 3) uint8 under ``observation.images.{agentview,wrist}``.
+
+        Returns:
+            float32 (B, action_dim) actions, env-ready (LIBERO gripper conventions applied).
+
+        Raises:
+            RemotePolicyError: the server failed (see ``ActClient.post``).
+        """
+        batch = len(next(iter(obs.values())))
+        if batch != self.n_envs:
+            raise ValueError(
+                f"batch of {batch} observations for n_envs={self.n_envs}; call reset(n)"
+            )
+        need = [i for i, q in enumerate(self._queues) if not q]
+        if need:
+            bodies = [self._body(obs, i) for i in need]
+            if self.max_workers > 1 and len(need) > 1:
+                with ThreadPoolExecutor(min(self.max_workers, len(need))) as pool:
+                    answers = list(pool.map(lambda b: self.client.post("/act", b), bodies))
+            else:
+                answers = [self.client.post("/act", b) for b in bodies]
+            for i, answer in zip(need, answers, strict=True):
+                self._queues[i].extend(self._decode(answer))
+                self._fresh[i] = False
+                self.requests += 1
+        return np.stack([q.popleft() for q in self._queues]).astype(np.float32)
+
+    def _body(self, obs: ObservationBatch, i: int) -> dict[str, Any]:
+        if self.convention == "libero":
+            body = {
+                "full_image": self._image(obs, AGENTVIEW_KEY, i),
+                "wrist_image": self._image(obs, WRIST_KEY, i),
+                "state": libero_state(obs[STATE_KEY][i]),
+                "instruction": self.instruction,
+            }
+        else:
+            body = {k: np.ascontiguousarray(v[i]) for k, v in obs.items()}
+            body["instruction"] = self.instruction
+        if self.sessions:
+            body["session"] = self.session_id(i)
+            body["reset"] = self._fresh[i]
+        return body
+
+    def _image(self, obs: ObservationBatch, key: str, i: int) -> np.ndarray:
+        """Env ``i``'s image under ``key`` rotated 180 degrees, else black 224x224x3.
+
+        Non-224 images are sent at their own size: OFT's server resizes them with its training
+        pipeline (``prepare_images_for_vla`` -> ``resize_image_for_policy``).
+        """
+        if key in obs:
+            image = np.asarray(obs[key][i])
+            if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+                raise ValueError(
+                    f"{key} must be (B, H, W, 3) uint8, got {image.shape} {image.dtype}"
+                )
+            return rotate_180(image)
+        if not self._warned_blind:
+            warnings.warn(
+                f"no {key} in the observation: sending black {OFT_IMAGE_SIZE}x{OFT_IMAGE_SIZE} "
+                "images (state-only deployment)",
+                stacklevel=3,
+            )
+            self._warned_blind = True
+        return np.zeros((OFT_IMAGE_SIZE, OFT_IMAGE_SIZE, 3), np.uint8)
+
+    def _decode(self, answer: Any) -> np.ndarray:
+        chunk = as_chunk(answer, self.action_dim)
+        if self.convention == "libero":
+            chunk = libero_gripper_to_env(chunk, binarize=self.binarize_gripper)
+        return chunk
+
+
+class OpenVLAOFTRemotePolicy(RemotePolicy):
+    """Client of an OpenVLA-OFT ``deploy.py`` server (LIBERO convention by default).
+
+    ``policy_id`` is ``openvla_oft_remote@<url>``. See the module docstring for what is sent
+    and how the answer is post-processed; all arguments are ``RemotePolicy``'s.
+    """
+
+    def __init__(
+        self, url: str = "http://127.0.0.1:8777", *, convention: str = "libero", **kwargs: Any
+    ):
+        super().__init__(url, convention=convention, **kwargs)
+
+    @property
+    def policy_id(self) -> str:
+        """``openvla_oft_remote@<url>`` whatever the convention."""
+        return f"openvla_oft_remote@{self.url}"
