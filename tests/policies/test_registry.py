@@ -11,8 +11,8 @@ def test_unknown_policy_lists_known_names():
     with pytest.raises(ValueError) as err:
         make_policy("foo")
     assert (
-        str(err.value)
-        == "unknown policy 'foo'; known: act, crest_mlp, diffusion, expert, openvla_oft_remote, remote, zero"
+        str(err.value) == "unknown policy 'foo'; known: act, crest_mlp, diffusion, expert, "
+        "openvla_oft_remote, remote, zero"
     )
 
 
