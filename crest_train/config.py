@@ -155,6 +155,9 @@ class AlgoConfig:
     finetune_steps: int = 2000
     batch_size: int = 256
     lr: float | None = None
+    label_budget: int = 0
+    """Expert labels a stage may collect (0: ``n_episodes`` decides); equal budgets make
+    algos comparable."""
 
     def __post_init__(self) -> None:
         from crest_train.algos import known_algos

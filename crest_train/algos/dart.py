@@ -34,7 +34,11 @@ class DART(Stage):
         rng = np.random.default_rng(stable_seed(ctx.seed, "dart"))
         parts: dict[str, list[np.ndarray]] = {}
         steps = 0
+        episodes = 0
         for ep in tqdm(range(cfg.n_episodes), desc="dart episodes", disable=not ctx.progress):
+            if cfg.label_budget and steps >= cfg.label_budget:
+                break
+            episodes += 1
             cand = ctx.resets[ep % len(ctx.resets)]
             sigma = float(rng.choice(cfg.reset_sigmas))
             env.restore(cand.state)
@@ -44,7 +48,10 @@ class DART(Stage):
             steps += n
         env.close()
         data = {k: np.concatenate(v) for k, v in parts.items()}
-        return data, {"env_steps": steps, "expert_labels": steps, "episodes": cfg.n_episodes}
+        if cfg.label_budget:
+            data = {k: v[: cfg.label_budget] for k, v in data.items()}
+        n = int(data["action"].shape[0])
+        return data, {"env_steps": steps, "expert_labels": n, "episodes": episodes}
 
     def _episode(self, env, expert, horizon: int, rng, ep: int, parts: dict) -> int:
         expert.reset()

@@ -31,7 +31,7 @@ def ctx():
 
 
 def test_unknown_algo_lists_known():
-    with pytest.raises(ValueError, match="unknown algo 'foo'; known: dart"):
+    with pytest.raises(ValueError, match="unknown algo 'foo'; known: bc, dart"):
         make_algo("foo", AlgoConfig())
 
 
@@ -61,3 +61,15 @@ def test_dart_collection_is_deterministic(ctx):
     b, _ = make_algo("dart", cfg).collect(ctx)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_label_budget_matches_data_across_algos(ctx):
+    budget = 57
+    cfg = AlgoConfig(
+        n_episodes=50, reset_sigmas=[0.03], action_noise=0.1, buffer_steps=5, label_budget=budget
+    )
+    dart, d_budget = make_algo("dart", cfg).collect(ctx)
+    bc, b_budget = make_algo("bc", cfg).collect(ctx)
+    assert dart["action"].shape[0] == bc["action"].shape[0] == budget
+    assert d_budget["expert_labels"] == b_budget["expert_labels"] == budget
+    assert set(dart) == set(bc)
