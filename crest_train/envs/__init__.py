@@ -14,18 +14,20 @@ from crest_train.envs.base import (
     SimState,
 )
 from crest_train.envs.registry import TASKS, known_tasks, make_env, register_task
-from crest_train.envs.tasks import TASK_SPECS, TaskSpec
+from crest_train.envs.tasks import SUITES, TASK_SPECS, TaskSpec, known_suites
 
 __all__ = [
     "ACTION_KEY",
     "ENV_STATE_KEY",
     "STATE_KEY",
     "TASKS",
+    "SUITES",
     "TASK_SPECS",
     "Observation",
     "SimEnv",
     "SimState",
     "TaskSpec",
+    "known_suites",
     "known_tasks",
     "make_env",
     "register_task",

@@ -1,6 +1,8 @@
 """gymnasium wrapper over a ``SimEnv``: sparse success reward, terminated on success.
 
-Registered ids (at import of ``crest_train.envs``): ``crest_train/Lift-v0``.
+Registered ids (at import of ``crest_train.envs``), one per ``TaskSpec.gym_id``:
+``crest_train/Lift-v0``, ``crest_train/Stack-v0``, ``crest_train/PickPlaceCan-v0``,
+``crest_train/Door-v0``.
 """
 
 from __future__ import annotations
@@ -14,10 +16,10 @@ from gymnasium import spaces
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation
 from crest_train.envs.tasks import TASK_SPECS
 
-GYM_IDS = {"lift": "crest_train/Lift-v0"}
+GYM_IDS = {name: spec.gym_id for name, spec in TASK_SPECS.items() if spec.gym_id}
 """Task name -> gymnasium id."""
 
-_OBS_DIMS = {"lift": (9, 10)}
+_OBS_DIMS = {"lift": (9, 10), "stack": (9, 23), "pick_place_can": (9, 14), "door": (9, 14)}
 
 
 class CrestGymEnv(gymnasium.Env):

@@ -7,7 +7,9 @@ when the model is built), and the robosuite internals in ``SimState.extras``: th
 integrated ``current_action``, the OSC controller's goals, nullspace target ``initial_joint``
 and cached kinematics (``new_update`` is False right after a reset, so the first control substep
 uses kinematics cached before the gripper and cube were placed), the robots' ``recent_*``
-buffers and the env's step counters.
+buffers and the env's step counters. Body poses set on the compiled model at reset (Door
+places the door through ``model.body_pos`` / ``body_quat``, PickPlace its bins and visual
+targets) are in neither the XML nor the MuJoCo state: snapshots carry all model body poses.
 
 Observations: robosuite's ``env.step`` returns observables sampled during the step (stale by
 the last substep's integration). Here ``step`` runs robosuite's own substep loop (forward,
@@ -101,6 +103,11 @@ def _numpy_seed(seed: int | None) -> Iterator[None]:
         np.random.set_state(saved)
 
 
+def _concat(raw: dict, keys: tuple[str, ...]) -> np.ndarray:
+    """Observables ``keys`` (scalars such as Door's ``hinge_qpos`` as length 1) as float32."""
+    return np.concatenate([np.atleast_1d(raw[k]) for k in keys]).astype(np.float32)
+
+
 def _as_f64(value) -> np.ndarray:
     return np.array(value, dtype=np.float64)
 
@@ -165,7 +172,9 @@ class RobosuiteEnv:
         return xml
 
     def _disable_unused_observables(self) -> None:
-        used = set(self.spec.state_keys) | set(self.spec.env_state_keys)
+        used = (
+            set(self.spec.state_keys) | set(self.spec.env_state_keys) | set(self.spec.helper_keys)
+        )
         for name in list(self.env._observables):
             if name not in used:
                 self.env.modify_observable(name, "enabled", False)
@@ -265,10 +274,8 @@ class RobosuiteEnv:
         self.sim.forward()
         raw = self.env._get_observations(force_update=True)
         return {
-            STATE_KEY: np.concatenate([raw[k] for k in self.spec.state_keys]).astype(np.float32),
-            ENV_STATE_KEY: np.concatenate([raw[k] for k in self.spec.env_state_keys]).astype(
-                np.float32
-            ),
+            STATE_KEY: _concat(raw, self.spec.state_keys),
+            ENV_STATE_KEY: _concat(raw, self.spec.env_state_keys),
         }
 
     # ------------------------------------------------------------------ snapshot / restore
@@ -318,6 +325,8 @@ class RobosuiteEnv:
             raise NotImplementedError("snapshot of controllers with interpolators")
         extras = {f"env.{k}": _as_f64([getattr(env, k)]) for k in _ENV_COUNTERS}
         extras["controller.new_update"] = _as_f64([controller.new_update])
+        extras["model.body_pos"] = _as_f64(self.sim.model.body_pos)
+        extras["model.body_quat"] = _as_f64(self.sim.model.body_quat)
         for attr in _CONTROLLER_ATTRS:
             if getattr(controller, attr, None) is not None:
                 extras[f"controller.{attr}"] = _as_f64(getattr(controller, attr))
@@ -337,6 +346,10 @@ class RobosuiteEnv:
         env.cur_time = float(extras["env.cur_time"][0])
         env.done = bool(extras["env.done"][0])
         controller.new_update = bool(extras["controller.new_update"][0])
+        for attr in ("body_pos", "body_quat"):
+            value = extras.get(f"model.{attr}")
+            if value is not None:
+                getattr(self.sim.model, attr)[:] = value
         for attr in _CONTROLLER_ATTRS:
             value = extras.get(f"controller.{attr}")
             # Memory layout matters bitwise (BLAS picks kernels by it): robosuite builds the

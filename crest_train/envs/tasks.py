@@ -1,7 +1,8 @@
 """Per-task specs for the robosuite backend: everything task-specific lives here.
 
-Adding a task (stack, door, pick_place_can) means adding one ``TaskSpec`` to ``TASK_SPECS``.
-This module does not import robosuite, so the registry can list tasks cheaply.
+Adding a task means adding one ``TaskSpec`` to ``TASK_SPECS`` (and its expert module under
+``envs/experts``); the registry, the gymnasium ids and the suites pick it up from here. This
+module does not import robosuite, so the registry can list tasks cheaply.
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ class TaskSpec:
         env_state_keys: robosuite observables concatenated into ``observation.environment_state``.
         state_keys: robosuite observables concatenated into ``observation.state``.
         env_kwargs: extra keyword arguments for ``robosuite.make`` beyond the shared defaults.
+        helper_keys: observables that must stay enabled (not observed) because others read
+            them from robosuite's observation cache.
+        gym_id: registered gymnasium id.
+        success_doc: the task predicate (robosuite ``_check_success``) in words.
     """
 
     name: str
@@ -33,6 +38,9 @@ class TaskSpec:
     env_state_keys: tuple[str, ...]
     state_keys: tuple[str, ...] = ROBOT_STATE_KEYS
     env_kwargs: dict = field(default_factory=dict)
+    helper_keys: tuple[str, ...] = ()
+    gym_id: str = ""
+    success_doc: str = ""
 
 
 TASK_SPECS: dict[str, TaskSpec] = {
@@ -42,8 +50,66 @@ TASK_SPECS: dict[str, TaskSpec] = {
         horizon=150,
         object_joints=("cube_joint0",),
         env_state_keys=("cube_pos", "cube_quat", "gripper_to_cube_pos"),  # == "object-state"
+        gym_id="crest_train/Lift-v0",
+        success_doc="cube centre more than 4 cm above the table top",
+    ),
+    "stack": TaskSpec(
+        name="stack",
+        env_name="Stack",
+        horizon=250,
+        object_joints=("cubeA_joint0", "cubeB_joint0"),
+        env_state_keys=(  # == "object-state" (23)
+            "cubeA_pos",
+            "cubeA_quat",
+            "cubeB_pos",
+            "cubeB_quat",
+            "gripper_to_cubeA",
+            "gripper_to_cubeB",
+            "cubeA_to_cubeB",
+        ),
+        gym_id="crest_train/Stack-v0",
+        success_doc="cubeA 4 cm above the table, touching cubeB, not grasped",
+    ),
+    "pick_place_can": TaskSpec(
+        name="pick_place_can",
+        env_name="PickPlaceCan",  # PickPlace(single_object_mode=2, object_type="can")
+        horizon=300,
+        # The other three objects' joints exist but robosuite parks them at (10, 10, 10).
+        object_joints=("Can_joint0",),
+        env_state_keys=("Can_pos", "Can_quat", "Can_to_robot0_eef_pos", "Can_to_robot0_eef_quat"),
+        helper_keys=("world_pose_in_gripper",),  # read by Can_to_robot0_eef_{pos,quat}
+        gym_id="crest_train/PickPlaceCan-v0",
+        success_doc="can in its bin quadrant, < 10 cm above the bin, grip site >= 7 cm away",
+    ),
+    "door": TaskSpec(
+        name="door",
+        env_name="Door",  # use_latch=True (robosuite default)
+        horizon=300,
+        # The door has no free joint: its hinge and latch are hinge joints (in qpos), and its
+        # placement is a model body pose (``model.body_pos``), not a joint.
+        object_joints=(),
+        env_state_keys=(  # == "object-state" (14)
+            "door_pos",
+            "handle_pos",
+            "door_to_eef_pos",
+            "handle_to_eef_pos",
+            "hinge_qpos",
+            "handle_qpos",
+        ),
+        gym_id="crest_train/Door-v0",
+        success_doc="door hinge opened more than 0.3 rad",
     ),
 }
+
+SUITES: dict[str, tuple[str, ...]] = {
+    "suite_default": ("lift", "stack", "pick_place_can", "door"),
+}
+"""Named task suites: suite name -> task names (all in ``TASK_SPECS``)."""
+
+
+def known_suites() -> list[str]:
+    """Sorted names of the task suites."""
+    return sorted(SUITES)
 
 
 def spec_for_env_name(env_name: str) -> TaskSpec:

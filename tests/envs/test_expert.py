@@ -24,8 +24,8 @@ def run_expert(env, seeds, noise: float = 0.0) -> tuple[float, float]:
 
 
 def test_make_expert_unknown():
-    with pytest.raises(ValueError, match="known: lift"):
-        make_expert("stack")
+    with pytest.raises(ValueError, match="known: door, lift, pick_place_can, stack"):
+        make_expert("foo")
 
 
 def test_expert_clean_50_seeds(lift_env):

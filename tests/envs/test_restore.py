@@ -136,3 +136,26 @@ def test_step_obs_equals_observation(lift_env, mixed_actions):
     cube = lift_env.sim.data.body_xpos[lift_env.env.cube_body_id]
     assert np.allclose(obs[ENV_STATE_KEY][:3], cube, atol=1e-6)
     assert np.allclose(obs[ENV_STATE_KEY][7:], lift_env.eef_pos() - cube, atol=1e-6)
+
+
+@pytest.mark.parametrize("task", ["lift", "stack", "pick_place_can", "door"])
+def test_restore_every_task_is_bitwise(task, mixed_actions):
+    """Per task: 150-step continuation after a 40-step prefix, in the same env and in a fresh
+    env reset to another seed (Door's placement lives in ``model.body_pos``, not the XML)."""
+    env = RobosuiteEnv(task)
+    actions = mixed_actions(5, PREFIX + SUFFIX)
+    env.reset(21)
+    for a in actions[:PREFIX]:
+        env.step(a)
+    snap = env.snapshot()
+    reference = rollout(env, actions[PREFIX:])
+    env.restore(snap)
+    assert_same(reference, rollout(env, actions[PREFIX:]))
+    env.close()
+    fresh = RobosuiteEnv(task)
+    fresh.reset(4321)
+    if task == "door":
+        assert not np.array_equal(fresh.sim.model.body_pos, snap.extras["model.body_pos"])
+    fresh.restore(snap)
+    assert_same(reference, rollout(fresh, actions[PREFIX:]))
+    fresh.close()

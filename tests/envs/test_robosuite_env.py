@@ -8,7 +8,9 @@ from crest_train.envs.robosuite_env import RobosuiteEnv
 
 def test_registry_errors_and_listing():
     assert "lift" in TASKS
-    with pytest.raises(ValueError, match=r"unknown task 'foo'; known: lift"):
+    with pytest.raises(
+        ValueError, match=r"unknown task 'foo'; known: door, lift, pick_place_can, stack"
+    ):
         make_env("foo")
 
 

@@ -12,7 +12,30 @@ def _lift(**kwargs) -> Any:
     return LiftExpert(**kwargs)
 
 
-EXPERTS: dict[str, Callable[..., Any]] = {"lift": _lift}
+def _stack(**kwargs) -> Any:
+    from crest_train.envs.experts.stack_expert import StackExpert
+
+    return StackExpert(**kwargs)
+
+
+def _pick_place_can(**kwargs) -> Any:
+    from crest_train.envs.experts.pick_place_can_expert import PickPlaceCanExpert
+
+    return PickPlaceCanExpert(**kwargs)
+
+
+def _door(**kwargs) -> Any:
+    from crest_train.envs.experts.door_expert import DoorExpert
+
+    return DoorExpert(**kwargs)
+
+
+EXPERTS: dict[str, Callable[..., Any]] = {
+    "lift": _lift,
+    "stack": _stack,
+    "pick_place_can": _pick_place_can,
+    "door": _door,
+}
 """Task name -> expert factory(**kwargs)."""
 
 
