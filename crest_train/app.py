@@ -208,7 +208,7 @@ class Runner:
         else:
             ctx = StageContext(
                 policy=policy,
-                resets=self.resets,
+                resets=self.reset_states(),
                 make_env=self.make_env,
                 expert=make_expert(self.cfg.task.name),
                 demo_data=bc_arrays(self.train_demos, (STATE_KEY, ENV_STATE_KEY)),
@@ -222,6 +222,25 @@ class Runner:
         if budget_path.exists():
             self.info["budgets"][name] = json.loads(budget_path.read_text())
         return name, policy
+
+    def reset_states(self):
+        """The stage's reset source: verified train states, or the train demos' initial states."""
+        from crest_train.audit.candidates import Candidate
+
+        if self.cfg.algo.resets == "crest":
+            return self.resets
+        return [
+            Candidate(
+                f"{d.init_snapshot.task}/{d.name}/start",
+                d.init_snapshot.task,
+                d.name,
+                0.0,
+                0,
+                d.length,
+                d.init_snapshot,
+            )
+            for d in self.train_demos
+        ]
 
     def base_policy(self):
         """The stage-0 policy: a checkpoint, BC on the train demos, or a control/remote one."""

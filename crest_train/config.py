@@ -155,6 +155,9 @@ class AlgoConfig:
     finetune_steps: int = 2000
     batch_size: int = 256
     lr: float | None = None
+    resets: str = "crest"
+    """Where episodes start: ``crest`` (verified mid-task train states) or ``initial_states``
+    (the train demos' own initial states only: the twin that shows what CREST resets add)."""
     label_budget: int = 0
     """Expert labels a stage may collect (0: ``n_episodes`` decides); equal budgets make
     algos comparable."""

@@ -46,6 +46,7 @@ def test_experiment_presets_differ():
         ("audit.phases=[1.5]", "audit.phases"),
         ("demos.n_audit=0", "demos.n_audit: must be >= 1"),
         ("wandb.mode=cloud", "wandb.mode"),
+        ("algo.resets=anywhere", "algo.resets: must be crest or initial_states"),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):
