@@ -182,6 +182,14 @@ class AlgoConfig:
             "algo.finetune_steps",
             f"must be >= 1, got {self.finetune_steps}",
         )
+        _check(
+            self.resets in ("crest", "initial_states"),
+            "algo.resets",
+            f"must be crest or initial_states, got '{self.resets}'",
+        )
+        _check(
+            self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}"
+        )
 
 
 @dataclass

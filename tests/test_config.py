@@ -47,6 +47,7 @@ def test_experiment_presets_differ():
         ("demos.n_audit=0", "demos.n_audit: must be >= 1"),
         ("wandb.mode=cloud", "wandb.mode"),
         ("algo.resets=anywhere", "algo.resets: must be crest or initial_states"),
+        ("algo.label_budget=-1", "algo.label_budget: must be >= 0"),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):
