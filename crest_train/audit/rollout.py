@@ -44,7 +44,9 @@ class Job:
 def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
     env.restore(job.start)
     if job.family == "none" or job.sigma == 0.0:
-        return env.observation(), {"qpos_l2": 0.0, "eef_shift": 0.0}
+        from crest_train.audit.fidelity import no_change
+
+        return env.observation(), no_change(env)
     measures = make_perturbation(job.family)(env, job.sigma, np.random.default_rng(job.noise_seed))
     return env.observation(), measures
 

@@ -42,4 +42,10 @@ def known_perturbations() -> list[str]:
     return sorted(_FAMILIES)
 
 
-from crest_train.audit.perturbations import robot_joint  # noqa: E402,F401  (registers)
+from crest_train.audit.perturbations import (  # noqa: E402,F401  (registers)
+    action_noise,
+    controller_realized,
+    object_xy,
+    robot_joint,
+    start,
+)

@@ -1,0 +1,157 @@
+"""On-disk cache of scripted-expert demo files, keyed by task, seed, count and code version.
+
+``cached_demos(task, n, seed)`` returns the path of a robomimic HDF5 file holding ``n``
+scripted demos generated from seeds ``seed, seed + 1, ...`` (``generate_demos``), generating it
+only on a miss. The file name carries the key: task, count, seed, ``crest_train.__version__``
+and a 12-hex-digit hash of the source of the task's expert module, the shared expert helpers
+(``experts/common.py``) and the generator (``datasets/generate.py``), so editing an expert
+invalidates its demos. Files are written atomically (unique temp file in the cache dir, then
+``os.replace``); a file that is unreadable, lacks ``data`` or holds the wrong number of demos is
+reported with a warning naming it and regenerated.
+
+The cache dir is ``$CREST_TRAIN_CACHE/demos`` if set, else ``~/.cache/crest_train/demos``.
+
+CLI: ``python -m crest_train.datasets.cache --tasks lift stack --n 50 --seed 0``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import os
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+
+import h5py
+
+import crest_train
+
+CACHE_ENV = "CREST_TRAIN_CACHE"
+"""Environment variable naming the cache root (demos live in ``<root>/demos``)."""
+
+
+def default_cache_dir() -> Path:
+    """``$CREST_TRAIN_CACHE/demos``, else ``~/.cache/crest_train/demos``."""
+    root = os.environ.get(CACHE_ENV)
+    base = Path(root) if root else Path.home() / ".cache" / "crest_train"
+    return base / "demos"
+
+
+def code_hash(task: str) -> str:
+    """12 hex digits of SHA-256 over the expert module, expert helpers and generator sources.
+
+    Args:
+        task: registered expert task name.
+    """
+    from crest_train.datasets import generate
+    from crest_train.envs.experts import common, make_expert
+
+    expert_module = sys.modules[type(make_expert(task)).__module__]
+    h = hashlib.sha256()
+    for module in (expert_module, common, generate):
+        h.update(Path(inspect.getsourcefile(module)).read_bytes())
+    return h.hexdigest()[:12]
+
+
+def cache_path(task: str, n: int, seed: int, cache_dir: Path | None = None) -> Path:
+    """Where the demos of this key live (the file may not exist yet)."""
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    version = crest_train.__version__
+    return cache_dir / f"{task}_n{n}_seed{seed}_v{version}_{code_hash(task)}.hdf5"
+
+
+def check_demo_file(path: Path, n: int) -> str | None:
+    """Why ``path`` is not a complete cache file of ``n`` demos, or None if it is."""
+    try:
+        with h5py.File(path, "r") as f:
+            if "data" not in f:
+                return "no 'data' group"
+            data = f["data"]
+            if "env_args" not in data.attrs:
+                return "no env_args"
+            names = [k for k in data if k.startswith("demo_")]
+            if len(names) != n:
+                return f"{len(names)} demos, expected {n}"
+            for name in names:
+                if "actions" not in data[name] or "states" not in data[name]:
+                    return f"{name} lacks actions/states"
+    except (OSError, KeyError, ValueError) as exc:
+        return f"unreadable ({exc})"
+    return None
+
+
+def cached_demos(
+    task: str, n: int, seed: int, cache_dir: Path | None = None, progress: bool = True
+) -> Path:
+    """Path of a demo file with ``n`` scripted ``task`` demos from ``seed``; generate on a miss.
+
+    Args:
+        task: registered task name with a scripted expert (``lift``).
+        n: number of successful demos.
+        seed: first env seed (failed seeds are skipped, see ``generate_demos``).
+        cache_dir: directory of the cache files; ``default_cache_dir()`` if None.
+        progress: show a progress bar while generating.
+
+    Returns:
+        The cache file (robomimic HDF5, ``read_demos`` reads it).
+    """
+    path = cache_path(task, n, seed, cache_dir)
+    if path.exists():
+        problem = check_demo_file(path, n)
+        if problem is None:
+            return path
+        warnings.warn(
+            f"{path}: corrupt or partial demo cache ({problem}); regenerating", stacklevel=2
+        )
+        path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _generate(task, n, seed, path, progress)
+    return path
+
+
+def _generate(task: str, n: int, seed: int, path: Path, progress: bool) -> None:
+    from crest_train.datasets.generate import generate_demos
+    from crest_train.datasets.robomimic_hdf5 import write_demos
+    from crest_train.envs.experts import make_expert
+    from crest_train.envs.registry import make_env
+
+    demos = generate_demos(lambda: make_env(task), make_expert(task), n, seed, progress=progress)
+    env = make_env(task)
+    env_args = env.env_args()
+    env.close()
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    tmp.unlink()  # write_demos refuses to overwrite
+    try:
+        write_demos(tmp, env_args, demos)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+        tmp.with_suffix(tmp.suffix + ".tmp").unlink(missing_ok=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI: generate (or reuse) the demo cache files of the given tasks; print their paths."""
+    import argparse
+
+    from tqdm.auto import tqdm
+
+    from crest_train.envs.tasks import SUITES
+
+    p = argparse.ArgumentParser(prog="python -m crest_train.datasets.cache", description=__doc__)
+    p.add_argument("--tasks", nargs="+", default=list(SUITES["suite_default"]))
+    p.add_argument("--n", type=int, default=50, help="demos per task")
+    p.add_argument("--seed", type=int, default=0, help="first env seed")
+    p.add_argument("--cache-dir", type=Path, default=None)
+    args = p.parse_args(argv)
+    for task in tqdm(args.tasks, desc="tasks"):
+        path = cached_demos(task, args.n, args.seed, args.cache_dir, progress=True)
+        tqdm.write(f"{task}: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
