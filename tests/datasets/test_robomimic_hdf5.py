@@ -104,3 +104,14 @@ def test_bad_files_give_clear_errors(tmp_path, demo_file):
         read_env_args(empty)
     with pytest.raises(KeyError, match="no demo 'demo_9'"):
         read_demo(path, "demo_9")
+
+
+@pytest.mark.parametrize("task", ["stack", "pick_place_can", "door"])
+def test_every_task_demo_replays_to_success_from_file(task, tmp_path):
+    demos = generate_demos(lambda: make_env(task), make_expert(task), 1, seed=3, progress=False)
+    env = make_env(task)
+    path = write_demos(tmp_path / f"{task}.hdf5", env.env_args(), demos)
+    fresh = RobosuiteEnv.from_env_args(read_env_args(path))
+    report = replay_demo(fresh, read_demo(path, "demo_0"))
+    assert report.success and report.success_step == demos[0].length
+    assert report.max_deviation == 0.0
