@@ -68,8 +68,20 @@ def prepare_demos(cfg: Config, make_env, run_dir: Path, progress: bool):
     path = run_dir / "demos.hdf5"
     n = cfg.demos.n_train + cfg.demos.n_audit
     if not path.exists():
+        task = cfg.task.name
+        varied = None
+        if cfg.demos.variation:
+
+            def varied(s: int):
+                return make_expert(task, rng=np.random.default_rng(s))
+
         demos = generate_demos(
-            make_env, make_expert(cfg.task.name), n, cfg.demos.seed, progress=progress
+            make_env,
+            make_expert(task),
+            n,
+            cfg.demos.seed,
+            progress=progress,
+            expert_for_seed=varied,
         )
         env = make_env()
         write_demos(path, env.env_args(), demos)

@@ -42,6 +42,9 @@ class DemoConfig:
     n_train: int = 40
     n_audit: int = 10
     seed: int = 0
+    variation: bool = False
+    """Seeded per-demo variations of the scripted expert (approach height, gains; the rng of
+    demo seed s is ``default_rng(s)``). Off by default: deterministic, near-unimodal demos."""
 
     def __post_init__(self) -> None:
         _check(self.n_train >= 1, "demos.n_train", f"must be >= 1, got {self.n_train}")

@@ -69,10 +69,13 @@ def generate_demos(
     seed: int,
     max_attempts_factor: int = 3,
     progress: bool = True,
+    expert_for_seed: Callable[[int], object] | None = None,
 ) -> list[Demo]:
     """Record ``n`` successful expert demos from seeds ``seed, seed + 1, ...``.
 
     Seeds whose episode fails are skipped (their count is in each demo's ``seed`` gaps).
+    ``expert_for_seed(s)``, when given, builds the expert for seed ``s`` (seeded per-demo
+    variations); otherwise ``expert`` records every demo.
     """
     env = make_env()
     demos: list[Demo] = []
@@ -81,7 +84,8 @@ def generate_demos(
     while len(demos) < n:
         if s - seed >= n * max_attempts_factor:
             raise RuntimeError(f"expert succeeded on only {len(demos)}/{s - seed} seeds")
-        demo = record_expert_demo(env, expert, s, f"demo_{len(demos)}")
+        who = expert_for_seed(s) if expert_for_seed is not None else expert
+        demo = record_expert_demo(env, who, s, f"demo_{len(demos)}")
         if demo is not None:
             demos.append(demo)
             bar.update(1)

@@ -115,3 +115,15 @@ def test_every_task_demo_replays_to_success_from_file(task, tmp_path):
     report = replay_demo(fresh, read_demo(path, "demo_0"))
     assert report.success and report.success_step == demos[0].length
     assert report.max_deviation == 0.0
+
+
+def test_seeded_demo_variation_differs_from_default_and_is_reproducible():
+    def varied(s):
+        return make_expert("lift", rng=np.random.default_rng(s))
+
+    kw = dict(progress=False, expert_for_seed=varied)
+    a = generate_demos(lambda: make_env("lift"), make_expert("lift"), 1, seed=5, **kw)
+    b = generate_demos(lambda: make_env("lift"), make_expert("lift"), 1, seed=5, **kw)
+    plain = generate_demos(lambda: make_env("lift"), make_expert("lift"), 1, seed=5, progress=False)
+    assert np.array_equal(a[0].actions, b[0].actions)
+    assert not np.array_equal(a[0].actions[:5], plain[0].actions[:5])
