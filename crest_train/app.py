@@ -165,7 +165,15 @@ class Runner:
             raise RuntimeError("no train candidate passed the validity filter: no DART resets")
         ids = [c.state_id for c in kept]
         self.plan = AuditPlan(
-            kept, a.family, a.sigmas, a.n_seeds, a.buffer_steps, a.seed, subset_hash(ids)
+            kept,
+            a.family,
+            a.sigmas,
+            a.n_seeds,
+            a.buffer_steps,
+            a.seed,
+            subset_hash(ids),
+            horizon_mode=a.horizon_mode,
+            task_horizon=env0.horizon,
         )
         self.starts = official_starts(self.envs[0], a.official_starts, a.official_seed)
         self.writer = RowWriter(self.run_dir / "rows.jsonl")

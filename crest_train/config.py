@@ -104,6 +104,9 @@ class AuditConfig:
     sigmas: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1])
     n_seeds: int = 2
     buffer_steps: int = 40
+    horizon_mode: str = "remaining"
+    """``remaining``: expert's remaining steps + buffer_steps; ``full``: the task's horizon from
+    every state (the full-horizon control)."""
     zero_steps: int = 10
     official_starts: int = 50
     official_seed: int = 100_000
@@ -143,6 +146,11 @@ class AuditConfig:
         )
         _check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
         _check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
+        _check(
+            self.horizon_mode in ("remaining", "full"),
+            "audit.horizon_mode",
+            f"must be remaining or full, got '{self.horizon_mode}'",
+        )
 
 
 @dataclass

@@ -40,7 +40,7 @@ def test_experiment_presets_differ():
     [
         ("algo.name=foo", "unknown algo 'foo'; known: bc, dart"),
         ("task.name=foo", "unknown task 'foo'; known: .*lift"),
-        ("audit.family=foo", "unknown audit.family 'foo'; known: robot_joint"),
+        ("audit.family=foo", "unknown audit.family 'foo'; known: action_noise, .*robot_joint"),
         ("policy.type=foo", "unknown policy 'foo'; known:"),
         ("audit.sigmas=[0.01,0.1]", "audit.sigmas: must contain audit.auc_upper=0.03"),
         ("audit.phases=[1.5]", "audit.phases"),
@@ -48,6 +48,7 @@ def test_experiment_presets_differ():
         ("wandb.mode=cloud", "wandb.mode"),
         ("algo.resets=anywhere", "algo.resets: must be crest or initial_states"),
         ("algo.label_budget=-1", "algo.label_budget: must be >= 0"),
+        ("audit.horizon_mode=long", "audit.horizon_mode: must be remaining or full"),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):

@@ -29,10 +29,13 @@ class AuditPlan:
         family: perturbation family name.
         sigmas: perturbed grid (the clean point 0 is always added).
         n_seeds: noise seeds per perturbed sigma.
-        buffer_steps: horizon = expert's remaining steps + this buffer.
+        buffer_steps: horizon = expert's remaining steps + this buffer (``remaining`` mode).
         base_seed: root of every noise seed.
         subset_hash: hash of the matched subset's ids, written in every row.
         split: which demos the states come from (``audit``).
+        horizon_mode: ``remaining`` (default) or ``full`` (the task's whole horizon from every
+            state: the paper's full-horizon control, Table VI).
+        task_horizon: the task's horizon in control steps, for ``full``.
     """
 
     states: Sequence[Candidate]
@@ -43,6 +46,8 @@ class AuditPlan:
     base_seed: int
     subset_hash: str
     split: str = "audit"
+    horizon_mode: str = "remaining"
+    task_horizon: int = 0
 
 
 def audit_jobs(plan: AuditPlan, stage: str, policy_id: str) -> list[Job]:
@@ -67,9 +72,14 @@ def audit_jobs(plan: AuditPlan, stage: str, policy_id: str) -> list[Job]:
                 "phase": c.phase,
                 "subset_hash": plan.subset_hash,
                 "rollout_seed": 0,
+                "horizon_mode": plan.horizon_mode,
             }
             seed = stable_seed(plan.base_seed, c.state_id, seed_index)
-            horizon = c.remaining + plan.buffer_steps
+            horizon = (
+                plan.task_horizon
+                if plan.horizon_mode == "full"
+                else c.remaining + plan.buffer_steps
+            )
             jobs.append(Job(key, c.state, plan.family, sigma, seed, horizon, meta))
     return jobs
 

@@ -84,3 +84,24 @@ def test_zero_policy_fails_from_verified_states(setup):
     outs = list(run_jobs(envs, ZeroPolicy(), jobs, progress=False))
     assert not any(o["success"] for o in outs)  # sanity: states are not trivially terminal
     assert all(o["steps"] == j.horizon for o, j in zip(outs, jobs, strict=True))
+
+
+def test_full_horizon_mode_gives_the_task_horizon(setup):
+    _, envs, cands, verdicts = setup
+    kept = [c for c, v in zip(cands, verdicts, strict=True) if v.verified]
+    plan = AuditPlan(
+        kept,
+        "robot_joint",
+        [0.03],
+        1,
+        20,
+        0,
+        "h",
+        horizon_mode="full",
+        task_horizon=envs[0].horizon,
+    )
+    jobs = audit_jobs(plan, "s", "p")
+    assert {j.horizon for j in jobs} == {envs[0].horizon}
+    assert {j.meta["horizon_mode"] for j in jobs} == {"full"}
+    short = audit_jobs(_plan(cands, verdicts), "s", "p")
+    assert [j.horizon for j in short] == [c.remaining + 20 for c in kept for _ in range(2)]
