@@ -27,7 +27,7 @@ def test_smoke_experiment(tmp_path):
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["stages"] == ["0_base", "1_dart"]
     rows = [json.loads(line) for line in (run_dir / "rows.jsonl").read_text().splitlines()]
-    assert {r["stage"] for r in rows} == {"0_base", "1_dart"}
+    assert {r["stage"] for r in rows} == {"0_base", "1_dart", "oracle"}
     n_rows = len(rows)
     # The report rebuilt from rows alone equals the one the run wrote.
     written = {n: (run_dir / n).read_text() for n in ("report.md", "metrics.json")}
