@@ -58,6 +58,17 @@ def _eef_site_id(env: SimEnv) -> int:
     return int(env.robot.eef_site_id)
 
 
+def _from_data(env: SimEnv, data) -> Capture:
+    """Copy the measured fields out of a ``MjData``."""
+    return Capture(
+        qpos=np.array(data.qpos, dtype=np.float64),
+        qvel=np.array(data.qvel, dtype=np.float64),
+        ctrl=np.array(data.ctrl, dtype=np.float64),
+        ncon=int(data.ncon),
+        eef=np.array(data.site_xpos[_eef_site_id(env)], dtype=np.float64),
+    )
+
+
 def capture(env: SimEnv) -> Capture:
     """Record the env's current state (no ``mj_forward`` here: the env's observation path runs it).
 
@@ -66,13 +77,7 @@ def capture(env: SimEnv) -> Capture:
             i.e. after ``restore`` / ``set_qpos`` / ``step`` / ``observation``.
     """
     _, data = _mj(env)
-    return Capture(
-        qpos=np.array(data.qpos, dtype=np.float64),
-        qvel=np.array(data.qvel, dtype=np.float64),
-        ctrl=np.array(data.ctrl, dtype=np.float64),
-        ncon=int(data.ncon),
-        eef=np.array(data.site_xpos[_eef_site_id(env)], dtype=np.float64),
-    )
+    return _from_data(env, data)
 
 
 def capture_state(env: SimEnv, state: SimState) -> Capture:
@@ -93,13 +98,7 @@ def capture_state(env: SimEnv, state: SimState) -> Capture:
     data = mujoco.MjData(model)
     mujoco.mj_setState(model, data, state.mujoco, mujoco.mjtState.mjSTATE_INTEGRATION)
     mujoco.mj_forward(model, data)
-    return Capture(
-        qpos=np.array(data.qpos, dtype=np.float64),
-        qvel=np.array(data.qvel, dtype=np.float64),
-        ctrl=np.array(data.ctrl, dtype=np.float64),
-        ncon=int(data.ncon),
-        eef=np.array(data.site_xpos[_eef_site_id(env)], dtype=np.float64),
-    )
+    return _from_data(env, data)
 
 
 def _as_capture(env: SimEnv, x: Capture | SimState | None) -> Capture:

@@ -124,13 +124,12 @@ def stage_metrics(
     if crest and oracle:
         out["oracle"] = oracle_metrics(crest, oracle, seed)
     if n_candidates and crest:
-        per_state_seed = {s: d for s, d in out["r_sigma"].items()}
-        n_seeds = {s: max(1, d["n"] // max(1, out["states"])) for s, d in per_state_seed.items()}
-        out["excluded_bounds"] = {
-            s: excluded_state_bounds(d["k"], d["n"], n_candidates * n_seeds[s])
-            for s, d in per_state_seed.items()
-            if d["n"] <= n_candidates * n_seeds[s]
-        }
+        bounds = {}
+        for s, d in out["r_sigma"].items():
+            n_cand = n_candidates * max(1, d["n"] // max(1, out["states"]))  # x noise seeds
+            if d["n"] <= n_cand:
+                bounds[s] = excluded_state_bounds(d["k"], d["n"], n_cand)
+        out["excluded_bounds"] = bounds
     return out
 
 

@@ -347,14 +347,10 @@ def oracle_table(metrics: dict, stage: str) -> list[str]:
     for sig, d in o["split"].items():
         drop = o["recoverable_drop"].get(sig)
         lines.append(
-            f"| {sig} | {_pct(o['oracle_rate'].get(sig))} | {_count(d['oracle_success'])} | "
-            f"{_count(d['oracle_failure'])} | {_pp(drop) if drop else 'n/a'} |"
+            f"| {sig} | {_pct(o['oracle_rate'].get(sig))} | {_pct(d['oracle_success'])} | "
+            f"{_pct(d['oracle_failure'])} | {_pp(drop) if drop else 'n/a'} |"
         )
     return lines
-
-
-def _count(d: dict) -> str:
-    return "n/a" if not d["n"] else f"{d['k']}/{d['n']} ({100 * d['rate']:.1f}%)"
 
 
 def scale_table(metrics: dict, stage: str) -> list[str]:
