@@ -1,9 +1,14 @@
-"""The harden-then-reaudit stage loop.
+"""The harden-then-reaudit stage loop, over one task or a task suite.
 
 demos -> BC base policy -> CREST audit -> for each stage: algo.train from CREST resets (train
-split) -> save checkpoint -> re-audit on the same matched audit set -> report. Every step that
-writes something is resumable: a rerun in the same run directory reuses the demo file, the
-checkpoints and the rows already written.
+split) -> save checkpoint -> re-audit on the same matched audit set -> report. With a suite
+(``task=suite_default``) every task gets its own demos, policy and stages (state-only policies
+differ in observation size per task), all rows go to one ``rows.jsonl`` and the report pools
+over tasks with task-clustered statistics. Every step that writes something is resumable: a
+rerun in the same run directory reuses the demo files, the checkpoints and the rows written.
+
+Layout: a single-task run keeps its files at the run dir's top (``demos.hdf5``,
+``checkpoints/<stage>``); a suite run puts them under ``tasks/<task>/``.
 """
 
 from __future__ import annotations
@@ -11,9 +16,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import shutil
 import subprocess
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -59,37 +65,60 @@ def make_task_env(task: str, horizon: int):
     return env
 
 
-def prepare_demos(cfg: Config, make_env, run_dir: Path, progress: bool):
-    """Generate (or reuse) the run's demo file; split it into train and held-out audit demos."""
+def _generate_into(cfg: Config, task: str, make_env, path: Path, progress: bool) -> None:
+    """Scripted demos of ``task`` into ``path``: copied from the demo cache, or generated."""
+    from crest_train.datasets.cache import cached_demos
     from crest_train.datasets.generate import generate_demos
-    from crest_train.datasets.robomimic_hdf5 import read_demos, write_demos
+    from crest_train.datasets.robomimic_hdf5 import write_demos
     from crest_train.envs.experts import make_expert
 
-    path = run_dir / "demos.hdf5"
-    n = cfg.demos.n_train + cfg.demos.n_audit
-    if not path.exists():
-        task = cfg.task.name
-        varied = None
-        if cfg.demos.variation:
+    d = cfg.demos
+    n = d.n_train + d.n_audit
+    varied = None
+    if d.variation:
 
-            def varied(s: int):
-                return make_expert(task, rng=np.random.default_rng(s))
+        def varied(s: int):
+            return make_expert(task, rng=np.random.default_rng(s))
 
-        demos = generate_demos(
-            make_env,
-            make_expert(task),
-            n,
-            cfg.demos.seed,
-            progress=progress,
-            expert_for_seed=varied,
-        )
-        env = make_env()
-        write_demos(path, env.env_args(), demos)
-        env.close()
+    if (
+        d.cache and not d.variation and not cfg.task.horizon
+    ):  # the cache holds default-horizon demos
+        shutil.copyfile(cached_demos(task, n, d.seed, progress=progress), path)
+        return
+    demos = generate_demos(
+        make_env, make_expert(task), n, d.seed, progress=progress, expert_for_seed=varied
+    )
+    env = make_env()
+    write_demos(path, env.env_args(), demos)
+    env.close()
+
+
+def prepare_demos(cfg: Config, task: str, make_env, task_dir: Path, progress: bool):
+    """The task's demos (a user file, or scripted ones in ``task_dir``), split train / audit.
+
+    Raises:
+        ValueError: the file holds fewer demos than ``n_train + n_audit`` or another task's.
+    """
+    from crest_train.datasets.robomimic_hdf5 import read_demos, read_env_args
+    from crest_train.envs.tasks import spec_for_env_name
+
+    d = cfg.demos
+    n = d.n_train + d.n_audit
+    if d.path:
+        path = Path(d.path)
+        file_task = spec_for_env_name(read_env_args(path)["env_name"]).name
+        if file_task != task:
+            raise ValueError(f"{path}: demos of task '{file_task}', but task.name is '{task}'")
+    else:
+        path = task_dir / "demos.hdf5"
+        if not path.exists():
+            _generate_into(cfg, task, make_env, path, progress)
     demos = read_demos(path)
-    if len(demos) != n:
-        raise ValueError(f"{path}: has {len(demos)} demos, config asks for {n}; use a new run dir")
-    return demos[: cfg.demos.n_train], demos[cfg.demos.n_train :]
+    if len(demos) < n or (not d.path and len(demos) != n):
+        raise ValueError(
+            f"{path}: has {len(demos)} demos, config asks for demos.n_train + demos.n_audit = {n}"
+        )
+    return demos[: d.n_train], demos[d.n_train : n]
 
 
 def verified_set(env, demos, phases, zero_steps, progress: bool = True):
@@ -135,59 +164,111 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
     return policy
 
 
+def _sum_budgets(budgets: list[dict]) -> dict:
+    """Key-wise sum of per-task budget dicts (numbers only)."""
+    out: dict = {}
+    for b in budgets:
+        for k, v in b.items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+@dataclass
+class TaskRun:
+    """One task's part of a run: its files, demos, envs, matched audit plan and reset set."""
+
+    task: str
+    dir: Path
+    make_env: object
+    train_demos: list = field(default_factory=list)
+    audit_demos: list = field(default_factory=list)
+    envs: list = field(default_factory=list)
+    plan: object = None
+    starts: list = field(default_factory=list)
+    resets: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    entries: list = field(default_factory=list)
+
+
 class Runner:
     """Holds the run's parts; each method is one step of the loop."""
 
     def __init__(self, cfg: Config, run_dir: Path, command: str = ""):
         self.cfg, self.run_dir, self.command = cfg, Path(run_dir), command
         self.progress = cfg.progress
-        self.make_env = functools.partial(make_task_env, cfg.task.name, cfg.task.horizon)
         self.info: dict = {"command": command, "stages": [], "stage_times_s": {}, "budgets": {}}
         self.common = {"code_version": code_version(), "config_hash": config_hash(cfg)}
+        names = cfg.task.tasks
+        self.tasks = {
+            t: TaskRun(
+                t,
+                self.run_dir if len(names) == 1 else self.run_dir / "tasks" / t,
+                functools.partial(make_task_env, t, cfg.task.horizon),
+            )
+            for t in names
+        }
 
     def setup(self) -> None:
-        """Demos, envs, the matched audit set, the train reset set, the official starts."""
-        from crest_train.audit.auditor import AuditPlan
+        """Per task: demos, envs, the verified sets and official starts; then one matched plan."""
         from crest_train.audit.candidates import subset_hash
         from crest_train.audit.rows import RowWriter
 
+        for tr in self.tasks.values():
+            tr.dir.mkdir(parents=True, exist_ok=True)
+            self._setup_task(tr)
+        ids = [c.state_id for tr in self.tasks.values() for c in tr.plan.states]
+        matched = subset_hash(ids)
+        for tr in self.tasks.values():
+            tr.plan = replace(tr.plan, subset_hash=matched)
+        self.writer = RowWriter(self.run_dir / "rows.jsonl")
         a = self.cfg.audit
-        self.train_demos, self.audit_demos = prepare_demos(
-            self.cfg, self.make_env, self.run_dir, self.progress
+        per_task = {t: tr.counts for t, tr in self.tasks.items()}
+        self.info.update(
+            {k: sum(c[k] for c in per_task.values()) for k in next(iter(per_task.values()))}
         )
-        self.envs = [self.make_env() for _ in range(a.n_envs)]
-        env0, pb = self.envs[0], self.progress
-        cands, verdicts, kept = verified_set(env0, self.audit_demos, a.phases, a.zero_steps, pb)
-        _, _, self.resets = verified_set(env0, self.train_demos, a.phases, a.zero_steps, pb)
+        self.info.update(
+            tasks=list(self.tasks),
+            per_task=per_task,
+            subset_hash=matched,
+            audit={"auc_upper": a.auc_upper, "clean_tol": a.clean_tol},
+        )
+        entries = [e for tr in self.tasks.values() for e in tr.entries]
+        (self.run_dir / "verified.json").write_text(json.dumps(entries, indent=1))
+
+    def _setup_task(self, tr: TaskRun) -> None:
+        from crest_train.audit.auditor import AuditPlan
+
+        a, pb = self.cfg.audit, self.progress
+        tr.train_demos, tr.audit_demos = prepare_demos(self.cfg, tr.task, tr.make_env, tr.dir, pb)
+        tr.envs = [tr.make_env() for _ in range(a.n_envs)]
+        env0 = tr.envs[0]
+        cands, verdicts, kept = verified_set(env0, tr.audit_demos, a.phases, a.zero_steps, pb)
+        _, _, tr.resets = verified_set(env0, tr.train_demos, a.phases, a.zero_steps, pb)
         if not kept:
-            raise RuntimeError("no audit candidate passed the expert-suffix validity filter")
-        if not self.resets:
-            raise RuntimeError("no train candidate passed the validity filter: no DART resets")
-        ids = [c.state_id for c in kept]
-        self.plan = AuditPlan(
+            raise RuntimeError(f"{tr.task}: no audit candidate passed the validity filter")
+        if not tr.resets:
+            raise RuntimeError(f"{tr.task}: no train candidate passed the validity filter")
+        tr.plan = AuditPlan(
             kept,
             a.family,
             a.sigmas,
             a.n_seeds,
             a.buffer_steps,
             a.seed,
-            subset_hash(ids),
+            "",
             horizon_mode=a.horizon_mode,
             task_horizon=env0.horizon,
         )
-        self.starts = official_starts(self.envs[0], a.official_starts, a.official_seed)
-        self.writer = RowWriter(self.run_dir / "rows.jsonl")
-        self.info.update(
-            candidates=len(cands),
-            valid=sum(v.valid for v in verdicts),
-            zero_terminal=sum(v.zero_terminal for v in verdicts),
-            verified=len(kept),
-            train_verified=len(self.resets),
-            subset_hash=self.plan.subset_hash,
-            audit={"auc_upper": a.auc_upper, "clean_tol": a.clean_tol},
-        )
+        tr.starts = official_starts(env0, a.official_starts, a.official_seed)
+        tr.counts = {
+            "candidates": len(cands),
+            "valid": sum(v.valid for v in verdicts),
+            "zero_terminal": sum(v.zero_terminal for v in verdicts),
+            "verified": len(kept),
+            "train_verified": len(tr.resets),
+        }
         arm = np.asarray(env0.arm_qpos_indices)
-        entries = [
+        tr.entries = [
             {
                 **asdict(v),
                 "task": c.task,
@@ -197,22 +278,35 @@ class Runner:
             }
             for c, v in zip(cands, verdicts, strict=True)
         ]
-        (self.run_dir / "verified.json").write_text(json.dumps(entries, indent=1))
 
-    def audit(self, stage: str, policy) -> None:
-        """Official starts and the CREST grid for one stage's policy, as rows."""
+    def audit(self, stage: str, policies: dict) -> None:
+        """Official starts and the CREST grid of every task for one stage's policies, as rows."""
         from crest_train.audit.auditor import audit_jobs, official_start_jobs, run_and_record
 
-        env0 = self.envs[0]
-        jobs = official_start_jobs(self.starts, env0.task, env0.horizon, stage, policy.policy_id)
-        jobs += audit_jobs(self.plan, stage, policy.policy_id)
-        run_and_record(
-            self.envs, policy, jobs, self.writer, self.common, f"audit {stage}", self.progress
-        )
+        for t, tr in self.tasks.items():
+            env0, pid = tr.envs[0], policies[t].policy_id
+            jobs = official_start_jobs(tr.starts, env0.task, env0.horizon, stage, pid)
+            jobs += audit_jobs(tr.plan, stage, pid)
+            desc = f"audit {stage}" + (f" {t}" if len(self.tasks) > 1 else "")
+            run_and_record(
+                tr.envs, policies[t], jobs, self.writer, self.common, desc, self.progress
+            )
         self.info["stages"].append(stage)
 
-    def stage(self, i: int, policy):
-        """Train stage i with the configured algo (or reload its checkpoint)."""
+    def stage(self, i: int, policies: dict) -> tuple[str, dict]:
+        """Train stage i of every task with the configured algo (or reload its checkpoints)."""
+        name = f"{i}_{self.cfg.algo.name}"
+        out, budgets = {}, {}
+        for t, tr in self.tasks.items():
+            out[t], budgets[t] = self._stage_task(tr, i, name, policies[t])
+        if all(b is not None for b in budgets.values()):
+            self.info["budgets"][name] = {
+                "budget": _sum_budgets([b["budget"] for b in budgets.values()]),
+                "per_task": budgets,
+            }
+        return name, out
+
+    def _stage_task(self, tr: TaskRun, i: int, name: str, policy):
         from crest_train.algos import make_algo
         from crest_train.algos.base import StageContext
         from crest_train.datasets.generate import bc_arrays
@@ -220,18 +314,17 @@ class Runner:
         from crest_train.envs.experts import make_expert
         from crest_train.policies import load_policy
 
-        name = f"{i}_{self.cfg.algo.name}"
-        ckpt = self.run_dir / "checkpoints" / name
+        ckpt = tr.dir / "checkpoints" / name
         budget_path = ckpt.with_suffix(".budget.json")
         if ckpt.exists():
             policy = load_policy(str(ckpt))
         else:
             ctx = StageContext(
                 policy=policy,
-                resets=self.reset_states(),
-                make_env=self.make_env,
-                expert=make_expert(self.cfg.task.name),
-                demo_data=bc_arrays(self.train_demos, (STATE_KEY, ENV_STATE_KEY)),
+                resets=self.reset_states(tr),
+                make_env=tr.make_env,
+                expert=make_expert(tr.task),
+                demo_data=bc_arrays(tr.train_demos, (STATE_KEY, ENV_STATE_KEY)),
                 seed=self.cfg.seed + 1000 * i,
                 progress=self.progress,
             )
@@ -239,16 +332,15 @@ class Runner:
             policy = result.policy
             policy.save(ckpt)
             budget_path.write_text(json.dumps({"budget": result.budget, "info": result.info}))
-        if budget_path.exists():
-            self.info["budgets"][name] = json.loads(budget_path.read_text())
-        return name, policy
+        budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
+        return policy, budget
 
-    def reset_states(self):
-        """The stage's reset source: verified train states, or the train demos' initial states."""
+    def reset_states(self, tr: TaskRun):
+        """A task's reset source: verified train states, or the train demos' initial states."""
         from crest_train.audit.candidates import Candidate
 
         if self.cfg.algo.resets == "crest":
-            return self.resets
+            return tr.resets
         return [
             Candidate(
                 f"{d.init_snapshot.task}/{d.name}/start",
@@ -259,31 +351,33 @@ class Runner:
                 d.length,
                 d.init_snapshot,
             )
-            for d in self.train_demos
+            for d in tr.train_demos
         ]
 
-    def base_policy(self):
-        """The stage-0 policy: a checkpoint, BC on the train demos, or a control/remote one."""
+    def base_policy(self, tr: TaskRun):
+        """A task's stage-0 policy: a checkpoint, BC on its train demos, or a control/remote one."""
         from crest_train.policies import load_policy, make_policy
 
         p = self.cfg.policy
         if p.checkpoint:
-            return load_policy(p.checkpoint)
+            return load_policy(p.checkpoint_for(tr.task))
         if p.trainable:
-            ckpt = self.run_dir / "checkpoints" / "0_base"
-            return train_base(self.cfg, self.train_demos, ckpt, self.progress)
+            return train_base(
+                self.cfg, tr.train_demos, tr.dir / "checkpoints" / "0_base", self.progress
+            )
         if p.type == "expert":
-            return make_policy("expert", envs=self.envs)
+            return make_policy("expert", envs=tr.envs)
         if p.type in ("remote", "openvla_oft_remote"):
-            return make_policy(p.type, url=p.url, instruction=p.instruction, n_envs=len(self.envs))
+            return make_policy(p.type, url=p.url, instruction=p.instruction, n_envs=len(tr.envs))
         return make_policy(p.type)
 
     def oracle(self) -> None:
-        """The perturbed expert-suffix oracle on the audit set (policy-independent, once)."""
+        """The perturbed expert-suffix oracle on every task's audit set (once per run)."""
         from crest_train.audit.auditor import run_oracle_suffix
 
-        demos = {d.name: d for d in self.audit_demos}
-        run_oracle_suffix(self.envs[0], self.plan, demos, self.writer, self.common, self.progress)
+        for tr in self.tasks.values():
+            demos = {d.name: d for d in tr.audit_demos}
+            run_oracle_suffix(tr.envs[0], tr.plan, demos, self.writer, self.common, self.progress)
 
     def run(self) -> dict:
         """The whole loop; returns the metrics written to metrics.json."""
@@ -292,17 +386,18 @@ class Runner:
         t0 = time.time()
         self.setup()
         self.oracle()
-        policy = self.base_policy()
-        self._timed("0_base", lambda: self.audit("0_base", policy), t0)
+        policies = {t: self.base_policy(tr) for t, tr in self.tasks.items()}
+        self._timed("0_base", lambda: self.audit("0_base", policies), t0)
         for i in range(1, self.cfg.stages + 1):
             ts = time.time()
-            name, policy = self.stage(i, policy)
-            self._timed(name, lambda n=name, p=policy: self.audit(n, p), ts)
+            name, policies = self.stage(i, policies)
+            self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
         self.info["wall_time_s"] = time.time() - t0
         (self.run_dir / "run_info.json").write_text(json.dumps(self.info, indent=2))
         metrics = build_report(self.run_dir)
-        for env in self.envs:
-            env.close()
+        for tr in self.tasks.values():
+            for env in tr.envs:
+                env.close()
         return metrics
 
     def _timed(self, name: str, fn, t0: float) -> None:

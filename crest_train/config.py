@@ -23,16 +23,28 @@ def _check_name(group: str, name: str, known: list[str]) -> None:
 
 @dataclass
 class TaskConfig:
-    """The simulator task; ``horizon`` 0 means the task's default (control steps)."""
+    """The simulator task, or a task suite.
+
+    With a suite (``suite_default``) every task runs with its own demos and policy and the
+    report pools them. ``horizon`` 0 means each task's default (control steps).
+    """
 
     name: str = "lift"
     horizon: int = 0
 
     def __post_init__(self) -> None:
         from crest_train.envs import known_tasks
+        from crest_train.envs.tasks import known_suites
 
-        _check_name("task", self.name, known_tasks())
+        _check_name("task", self.name, known_tasks() + known_suites())
         _check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """The task names this config runs (one, or a suite's)."""
+        from crest_train.envs.tasks import SUITES
+
+        return SUITES.get(self.name, (self.name,))
 
 
 @dataclass
@@ -45,10 +57,21 @@ class DemoConfig:
     variation: bool = False
     """Seeded per-demo variations of the scripted expert (approach height, gains; the rng of
     demo seed s is ``default_rng(s)``). Off by default: deterministic, near-unimodal demos."""
+    path: str | None = None
+    """A robomimic HDF5 demo file to use instead of scripted demos: its first ``n_train``
+    demos train, the next ``n_audit`` are audited (single task only)."""
+    cache: bool = True
+    """Reuse scripted demos from the demo cache (``$CREST_TRAIN_CACHE/demos``, else
+    ``~/.cache/crest_train/demos``; keyed by task, seed, count and code version). The run dir
+    always gets its own copy."""
 
     def __post_init__(self) -> None:
         _check(self.n_train >= 1, "demos.n_train", f"must be >= 1, got {self.n_train}")
         _check(self.n_audit >= 1, "demos.n_audit", f"must be >= 1, got {self.n_audit}")
+        if self.path is not None:
+            from pathlib import Path
+
+            _check(Path(self.path).is_file(), "demos.path", f"no file at '{self.path}'")
 
 
 @dataclass
@@ -78,7 +101,7 @@ class PolicyConfig:
         _check_name("policy", self.type, known_policies())
         _check(self.bc_steps >= 1, "policy.bc_steps", f"must be >= 1, got {self.bc_steps}")
         _check(self.batch_size >= 1, "policy.batch_size", f"must be >= 1, got {self.batch_size}")
-        if self.checkpoint is not None:
+        if self.checkpoint is not None and "%task%" not in self.checkpoint:
             _check(
                 Path(self.checkpoint).is_dir(),
                 "policy.checkpoint",
@@ -86,6 +109,11 @@ class PolicyConfig:
             )
         if self.type in ("remote", "openvla_oft_remote"):
             _check(bool(self.url), "policy.url", f"policy '{self.type}' needs policy.url")
+
+    def checkpoint_for(self, task: str) -> str:
+        """The checkpoint directory of ``task`` (``%task%`` in ``checkpoint`` is replaced)."""
+        assert self.checkpoint is not None
+        return self.checkpoint.replace("%task%", task)
 
     @property
     def trainable(self) -> bool:
@@ -234,7 +262,25 @@ class Config:
     name: str = "run"
 
     def __post_init__(self) -> None:
+        from pathlib import Path
+
         _check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+        tasks = self.task.tasks
+        _check(
+            self.demos.path is None or len(tasks) == 1,
+            "demos.path",
+            f"one demo file cannot serve the suite '{self.task.name}'; pick one task",
+        )
+        ckpt = self.policy.checkpoint
+        if ckpt is not None:
+            _check(
+                len(tasks) == 1 or "%task%" in ckpt,
+                "policy.checkpoint",
+                "a suite needs one checkpoint per task: put %task% in the path",
+            )
+            for t in tasks:
+                path = self.policy.checkpoint_for(t)
+                _check(Path(path).is_dir(), "policy.checkpoint", f"no checkpoint at '{path}'")
         _check(
             self.stages == 0 or self.policy.trainable,
             "stages",

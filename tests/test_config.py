@@ -49,6 +49,9 @@ def test_experiment_presets_differ():
         ("algo.resets=anywhere", "algo.resets: must be crest or initial_states"),
         ("algo.label_budget=-1", "algo.label_budget: must be >= 0"),
         ("audit.horizon_mode=long", "audit.horizon_mode: must be remaining or full"),
+        ("task.name=foo", "known: .*suite_default"),
+        ("demos.path=/nonexistent/demos.hdf5", "demos.path: no file at '/nonexistent/"),
+        ("policy.checkpoint=/nonexistent/%task%", "policy.checkpoint: no checkpoint at"),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):
@@ -60,3 +63,23 @@ def test_unknown_key_is_rejected():
     # OmegaConf.to_object silently drops a key added with '+'; to_config names it.
     with pytest.raises(ValueError, match="audit.nosuchfield: unknown field; known: auc_upper"):
         to_config(_compose(["+audit.nosuchfield=1"]))
+
+
+def test_suite_names_its_tasks():
+    cfg = to_config(_compose(["task=suite_default"]))
+    assert cfg.task.tasks == ("lift", "stack", "pick_place_can", "door")
+    assert to_config(_compose(["task=stack"])).task.tasks == ("stack",)
+
+
+def test_suite_needs_per_task_checkpoints_and_no_single_demo_file(tmp_path):
+    (tmp_path / "ckpt").mkdir()
+    with pytest.raises(ValueError, match=r"policy.checkpoint: a suite needs one checkpoint"):
+        to_config(_compose(["task=suite_default", f"policy.checkpoint={tmp_path / 'ckpt'}"]))
+    for t in ("lift", "stack", "pick_place_can", "door"):
+        (tmp_path / t).mkdir()
+    cfg = to_config(_compose(["task=suite_default", f"policy.checkpoint={tmp_path}/%task%"]))
+    assert cfg.policy.checkpoint_for("door") == str(tmp_path / "door")
+    demo_file = tmp_path / "demos.hdf5"
+    demo_file.write_bytes(b"")
+    with pytest.raises(ValueError, match=r"demos.path: one demo file cannot serve the suite"):
+        to_config(_compose(["task=suite_default", f"demos.path={demo_file}"]))

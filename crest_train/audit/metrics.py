@@ -200,7 +200,35 @@ def auc_gain_ci(base: Sequence[dict], stage: Sequence[dict], upper: float, seed:
         return {"estimate": float("nan"), "low": float("nan"), "high": float("nan"), "n": 0}
     res = paired_bootstrap_diff([a[s] for s in common], [b[s] for s in common], seed=seed)
     res["unpaired"] = len(set(a) ^ set(b))
+    tasks = [s.split("/", 1)[0] for s in common]
+    if len(set(tasks)) > 1:
+        res["task_clustered"] = task_clustered_paired_diff(
+            [a[s] for s in common], [b[s] for s in common], tasks, states=common, seed=seed
+        )
     return res
+
+
+def per_task_stages(rows: Sequence[dict], stages: Sequence[str], upper: float) -> dict:
+    """Per task, per stage: official-start rate, R_0, AUC[0, upper] and state count.
+
+    The AUC is the mean of per-state AUCs (``state_aucs``) of the task's matched states.
+    """
+    out: dict = defaultdict(dict)
+    for s in stages:
+        rs = [r for r in rows if r["stage"] == s]
+        aucs = state_aucs([r for r in rs if r["kind"] == "crest"], upper)
+        for task in sorted({row_task(r) for r in rs if r["kind"] in ("crest", "official_start")}):
+            mine = [r for r in rs if row_task(r) == task]
+            crest = [r for r in mine if r["kind"] == "crest" and float(r["sigma"]) == 0.0]
+            official = [r for r in mine if r["kind"] == "official_start"]
+            ta = [v for sid, v in aucs.items() if sid.split("/", 1)[0] == task]
+            out[task][s] = {
+                "official_start": _rate(official) if official else None,
+                "r0": _rate(crest) if crest else None,
+                "auc": float(np.mean(ta)) if ta else float("nan"),
+                "states": len(ta),
+            }
+    return dict(out)
 
 
 def run_metrics(
@@ -239,9 +267,13 @@ def run_metrics(
         if prev is not None and "auc" in m and "auc" in prev:
             m["auc_gain_prev"] = m["auc"] - prev["auc"]
         prev = m
-    return {
+    out = {
         "stages": list(stages),
         "per_stage": per,
         "auc_upper": auc_upper,
         "clean_tol": clean_tol,
     }
+    tasks = per_task_stages(rows, stages, auc_upper)
+    if len(tasks) > 1:
+        out["per_task_stages"] = tasks
+    return out

@@ -57,6 +57,34 @@ def stage_table(metrics: dict) -> list[str]:
     return lines
 
 
+def per_task_stage_table(metrics: dict) -> list[str]:
+    """A suite's tasks x stages: official start, R_0 and AUC per task (markdown lines)."""
+    pts = metrics.get("per_task_stages")
+    if not pts:
+        return []
+    stages, upper = metrics["stages"], metrics["auc_upper"]
+    head = ["task", "stage", "official start", "R_0", f"AUC[0,{upper:g}]", "states"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for task, by_stage in pts.items():
+        for s in stages:
+            d = by_stage.get(s)
+            if d is None:
+                continue
+            auc = "n/a" if math.isnan(d["auc"]) else f"{d['auc']:.3f}"
+            cells = [task, s, _pct(d["official_start"]), _pct(d["r0"]), auc, str(d["states"])]
+            lines.append("| " + " | ".join(cells) + " |")
+    gains = []
+    for s in stages[1:]:
+        tc = (metrics["per_stage"][s].get("auc_gain_ci") or {}).get("task_clustered")
+        if tc:
+            gains.append(
+                f"- `{s}`: AUC gain vs base {tc['estimate']:+.3f}, task-clustered 95% CI "
+                f"[{tc['low']:+.3f}, {tc['high']:+.3f}] ({len(pts)} tasks; tasks resampled, "
+                "then states within each task)"
+            )
+    return lines + ([""] + gains if gains else [])
+
+
 def _boot(d: dict | None) -> str:
     if not d or d.get("low") is None or math.isnan(d["low"]):
         return "n/a"
@@ -215,6 +243,8 @@ def render_markdown(metrics: dict, info: dict) -> str:
         f"{100 * metrics['clean_tol']:g} points of the base stage.",
         "",
     ]
+    if metrics.get("per_task_stages"):
+        out += ["## Per task", ""] + per_task_stage_table(metrics) + [""]
     out += ["## Core audit (base stage)", ""] + core_table(metrics, info) + [""]
     out += ["## Diagnostic panel", ""] + diagnostic_panel(metrics, info) + [""]
     for s in metrics["stages"]:

@@ -3,9 +3,10 @@
 ``cached_demos(task, n, seed)`` returns the path of a robomimic HDF5 file holding ``n``
 scripted demos generated from seeds ``seed, seed + 1, ...`` (``generate_demos``), generating it
 only on a miss. The file name carries the key: task, count, seed, ``crest_train.__version__``
-and a 12-hex-digit hash of the source of the task's expert module, the shared expert helpers
-(``experts/common.py``) and the generator (``datasets/generate.py``), so editing an expert
-invalidates its demos. Files are written atomically (unique temp file in the cache dir, then
+and a 12-hex-digit ``code_hash`` of the sources the demos depend on (the task's expert, the
+shared expert helpers, the generator, the env wrapper, the task specs) and the robosuite and
+MuJoCo versions, so editing an expert or the stepping invalidates its demos.
+Files are written atomically (unique temp file in the cache dir, then
 ``os.replace``); a file that is unreadable, lacks ``data`` or holds the wrong number of demos is
 reported with a warning naming it and regenerated.
 
@@ -40,18 +41,25 @@ def default_cache_dir() -> Path:
 
 
 def code_hash(task: str) -> str:
-    """12 hex digits of SHA-256 over the expert module, expert helpers and generator sources.
+    """12 hex digits of SHA-256 over every source a demo depends on, and the sim versions.
+
+    The expert module, the shared expert helpers, the generator, the robosuite env wrapper and
+    the task specs, plus the robosuite and MuJoCo versions.
 
     Args:
         task: registered expert task name.
     """
+    from importlib.metadata import version
+
     from crest_train.datasets import generate
+    from crest_train.envs import robosuite_env, tasks
     from crest_train.envs.experts import common, make_expert
 
     expert_module = sys.modules[type(make_expert(task)).__module__]
     h = hashlib.sha256()
-    for module in (expert_module, common, generate):
+    for module in (expert_module, common, generate, robosuite_env, tasks):
         h.update(Path(inspect.getsourcefile(module)).read_bytes())
+    h.update(f"robosuite=={version('robosuite')} mujoco=={version('mujoco')}".encode())
     return h.hexdigest()[:12]
 
 
