@@ -280,13 +280,27 @@ class Runner:
         ]
 
     def audit(self, stage: str, policies: dict) -> None:
-        """Official starts and the CREST grid of every task for one stage's policies, as rows."""
-        from crest_train.audit.auditor import audit_jobs, official_start_jobs, run_and_record
+        """Official starts and the CREST grid of every task for one stage's policies, as rows.
 
+        The base stage also runs the full-horizon control (``audit.full_horizon``).
+        """
+        from crest_train.audit.auditor import (
+            audit_jobs,
+            full_horizon_jobs,
+            official_start_jobs,
+            run_and_record,
+        )
+
+        a = self.cfg.audit
+        base = not self.info["stages"]
         for t, tr in self.tasks.items():
             env0, pid = tr.envs[0], policies[t].policy_id
-            jobs = official_start_jobs(tr.starts, env0.task, env0.horizon, stage, pid)
+            jobs = official_start_jobs(
+                tr.starts, env0.task, env0.horizon, stage, pid, a.start_sigmas, a.seed
+            )
             jobs += audit_jobs(tr.plan, stage, pid)
+            if base and a.full_horizon:
+                jobs += full_horizon_jobs(tr.plan, stage, pid, a.auc_upper)
             desc = f"audit {stage}" + (f" {t}" if len(self.tasks) > 1 else "")
             run_and_record(
                 tr.envs, policies[t], jobs, self.writer, self.common, desc, self.progress
@@ -372,12 +386,15 @@ class Runner:
         return make_policy(p.type)
 
     def oracle(self) -> None:
-        """The perturbed expert-suffix oracle on every task's audit set (once per run)."""
-        from crest_train.audit.auditor import run_oracle_suffix
+        """The configured oracles on every task's audit set (policy-independent, once)."""
+        from crest_train.audit.auditor import run_oracle
 
         for tr in self.tasks.values():
             demos = {d.name: d for d in tr.audit_demos}
-            run_oracle_suffix(tr.envs[0], tr.plan, demos, self.writer, self.common, self.progress)
+            for kind in self.cfg.audit.oracles:
+                run_oracle(
+                    tr.envs[0], tr.plan, demos, self.writer, self.common, kind, self.progress
+                )
 
     def run(self) -> dict:
         """The whole loop; returns the metrics written to metrics.json."""

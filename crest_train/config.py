@@ -127,7 +127,7 @@ class PolicyConfig:
 class AuditConfig:
     """The thin CREST audit (sigma in the family's unit: rad for robot_joint)."""
 
-    phases: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
+    phases: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75])
     family: str = "robot_joint"
     sigmas: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1])
     n_seeds: int = 2
@@ -135,8 +135,17 @@ class AuditConfig:
     horizon_mode: str = "remaining"
     """``remaining``: expert's remaining steps + buffer_steps; ``full``: the task's horizon from
     every state (the full-horizon control)."""
+    full_horizon: bool = True
+    """Also run the base stage's sigma 0 and ``auc_upper`` jobs with the task's whole horizon
+    (kind ``full_horizon``): the control for failures caused by too little suffix time."""
+    oracles: list[str] = field(default_factory=lambda: ["oracle_suffix", "oracle_tracking"])
+    """Policy-independent oracles run once from every perturbed audit state: the open-loop
+    expert suffix and the demo-tracking (IK/OSC) corrective expert."""
     zero_steps: int = 10
     official_starts: int = 50
+    start_sigmas: list[float] = field(default_factory=lambda: [0.03])
+    """Official starts are also run with their initial arm joints perturbed (``start`` family,
+    rad), one noise seed each."""
     official_seed: int = 100_000
     auc_upper: float = 0.03
     clean_tol: float = 0.02
@@ -164,6 +173,14 @@ class AuditConfig:
             f"must contain audit.auc_upper={self.auc_upper} for the AUC, got {list(self.sigmas)}",
         )
         _check(self.n_seeds >= 1, "audit.n_seeds", f"must be >= 1, got {self.n_seeds}")
+        known_oracles = ["oracle_suffix", "oracle_tracking"]
+        for o in self.oracles:
+            _check_name("audit.oracles", o, known_oracles)
+        _check(
+            all(s > 0 for s in self.start_sigmas),
+            "audit.start_sigmas",
+            f"must be > 0 (the unperturbed start always runs), got {list(self.start_sigmas)}",
+        )
         _check(
             self.buffer_steps >= 0, "audit.buffer_steps", f"must be >= 0, got {self.buffer_steps}"
         )

@@ -32,7 +32,7 @@ def test_experiment_presets_differ():
     smoke = to_config(_compose(["+experiment=smoke"]))
     full = to_config(_compose(["+experiment=dart_recovery"]))
     assert smoke.demos.n_train < full.demos.n_train
-    assert full.audit.sigmas == [0.01, 0.03, 0.1] and full.audit.phases == [0.25, 0.5, 0.75]
+    assert full.audit.sigmas == [0.01, 0.03, 0.1] and full.audit.phases == [0.0, 0.25, 0.5, 0.75]
 
 
 @pytest.mark.parametrize(

@@ -85,23 +85,50 @@ def audit_jobs(plan: AuditPlan, stage: str, policy_id: str) -> list[Job]:
 
 
 def official_start_jobs(
-    starts: Sequence[tuple[int, SimState]], task: str, horizon: int, stage: str, policy_id: str
+    starts: Sequence[tuple[int, SimState]],
+    task: str,
+    horizon: int,
+    stage: str,
+    policy_id: str,
+    start_sigmas: Sequence[float] = (),
+    base_seed: int = 0,
 ) -> list[Job]:
-    """Unperturbed rollouts from the task's own seeded starts (the benchmark anchor)."""
+    """Rollouts from the task's own seeded starts (the benchmark anchor).
+
+    One unperturbed rollout per start, plus one per ``start_sigmas`` entry with the ``start``
+    family (arm joints of the initial state, rad), its noise seeded by (base_seed, state id).
+    """
     jobs = []
     for seed, state in starts:
-        key = {
-            "stage": stage,
-            "kind": "official_start",
-            "split": "heldout_seeds",
-            "state_id": f"{task}/start/seed{seed}",
-            "family": "none",
-            "sigma": 0.0,
-            "seed_index": 0,
-            "policy_id": policy_id,
-        }
+        sid = f"{task}/start/seed{seed}"
         meta = {"task": task, "demo": "", "phase": 0.0, "subset_hash": "", "rollout_seed": seed}
-        jobs.append(Job(key, state, "none", 0.0, 0, horizon, meta))
+        for family, sigma in [("none", 0.0)] + [("start", float(s)) for s in start_sigmas]:
+            key = {
+                "stage": stage,
+                "kind": "official_start",
+                "split": "heldout_seeds",
+                "state_id": sid,
+                "family": family,
+                "sigma": sigma,
+                "seed_index": 0,
+                "policy_id": policy_id,
+            }
+            noise = stable_seed(base_seed, sid, 0) if sigma else 0
+            jobs.append(Job(key, state, family, sigma, noise, horizon, meta))
+    return jobs
+
+
+def full_horizon_jobs(plan: AuditPlan, stage: str, policy_id: str, upper: float) -> list[Job]:
+    """The full-horizon control (CREST Table VI) as kind ``full_horizon`` jobs.
+
+    The plan's sigma 0 and ``upper`` jobs, rerun with the task's whole horizon from every state.
+    """
+    jobs = []
+    for j in audit_jobs(plan, stage, policy_id):
+        if j.sigma == 0.0 or abs(j.sigma - upper) < 1e-12:
+            key = {**j.key, "kind": "full_horizon"}
+            meta = {**j.meta, "horizon_mode": "full"}
+            jobs.append(Job(key, j.start, j.family, j.sigma, j.noise_seed, plan.task_horizon, meta))
     return jobs
 
 
@@ -131,19 +158,92 @@ def run_and_record(
 
 
 ORACLE_STAGE = "oracle"
+ORACLES = {"oracle_suffix": "expert_suffix", "oracle_tracking": "eef_tracking"}
+"""Oracle row kinds -> their policy id."""
+
+
+def oracle_jobs(plan: AuditPlan, kind: str = "oracle_suffix") -> list[Job]:
+    """An oracle's job for every (state, sigma, seed) of the plan.
+
+    Keys mirror :func:`audit_jobs` (stage ``oracle``, kind ``oracle_suffix`` or
+    ``oracle_tracking``, policy ``expert_suffix`` / ``eef_tracking``), so oracle rows join
+    policy rows on (state_id, sigma, seed_index).
+    """
+    jobs = []
+    for j in audit_jobs(plan, ORACLE_STAGE, ORACLES[kind]):
+        key = {**j.key, "kind": kind}
+        jobs.append(Job(key, j.start, j.family, j.sigma, j.noise_seed, j.horizon, j.meta))
+    return jobs
 
 
 def oracle_suffix_jobs(plan: AuditPlan) -> list[Job]:
-    """The perturbed expert-suffix oracle for every (state, sigma, seed) of the plan.
+    """The perturbed expert-suffix oracle's jobs (:func:`oracle_jobs` of ``oracle_suffix``)."""
+    return oracle_jobs(plan, "oracle_suffix")
 
-    Keys mirror :func:`audit_jobs` (stage ``oracle``, kind ``oracle_suffix``, policy
-    ``expert_suffix``), so oracle rows join policy rows on (state_id, sigma, seed_index).
+
+class _ClosedLoop:
+    """A sized lazy action sequence: each action is ``fn(env)`` read when it is needed.
+
+    Handed to :func:`run_open_loop`, it turns the open-loop runner into a closed-loop one
+    without a second rollout loop.
     """
-    jobs = []
-    for j in audit_jobs(plan, ORACLE_STAGE, "expert_suffix"):
-        key = {**j.key, "kind": "oracle_suffix"}
-        jobs.append(Job(key, j.start, j.family, j.sigma, j.noise_seed, j.horizon, j.meta))
-    return jobs
+
+    def __init__(self, env: SimEnv, fn, n: int):
+        self.env, self.fn, self.n = env, fn, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        for _ in range(self.n):
+            yield self.fn(self.env)
+
+
+def run_oracle(
+    env: SimEnv,
+    plan: AuditPlan,
+    demos: dict,
+    writer: RowWriter,
+    common: dict,
+    kind: str = "oracle_suffix",
+    progress: bool = True,
+) -> int:
+    """Run an oracle from every perturbed audit state; returns rows written.
+
+    ``oracle_suffix``: demo d's recorded actions from k, open loop (the perturbed expert
+    suffix). ``oracle_tracking``: the demo-tracking corrective expert (CREST §VI-B IK/OSC
+    proportional EEF-tracking oracle: servo back to demo d's grip-site pose, then its suffix),
+    closed loop for the job's horizon.
+
+    Args:
+        env: any env of the task (restored per job).
+        plan: the audit plan whose states, sigmas and seeds the oracle covers.
+        demos: demo name -> Demo.
+        writer: the run's rows file; keys already written are skipped.
+        common: fields added to every row (code version, config hash).
+        kind: ``oracle_suffix`` or ``oracle_tracking``.
+        progress: show a progress bar.
+    """
+    from tqdm.auto import tqdm
+
+    from crest_train.envs.experts.corrective import DemoTrackingExpert
+
+    ks = {c.state_id: (c.demo, c.k) for c in plan.states}
+    todo = [j for j in oracle_jobs(plan, kind) if not writer.has(row_key(j.key))]
+    trackers: dict = {}
+    rows = []
+    for j in tqdm(todo, desc=kind.replace("_", " "), disable=not progress, leave=False):
+        name, k = ks[j.key["state_id"]]
+        demo = demos[name]
+        if kind == "oracle_suffix":
+            actions = demo.actions[k:]
+        else:
+            if name not in trackers:
+                trackers[name] = DemoTrackingExpert(demo)
+            trackers[name].track(demo, k)
+            actions = _ClosedLoop(env, trackers[name].action, j.horizon)
+        rows.append({**run_open_loop(env, j, actions), **common})
+    return writer.append(rows)
 
 
 def run_oracle_suffix(
@@ -154,22 +254,5 @@ def run_oracle_suffix(
     common: dict,
     progress: bool = True,
 ) -> int:
-    """Run the open-loop expert suffix from every perturbed audit state; returns rows written.
-
-    Args:
-        env: any env of the task (restored per job).
-        plan: the audit plan whose states, sigmas and seeds the oracle covers.
-        demos: demo name -> Demo (the suffix of a state is ``demo.actions[k:]``).
-        writer: the run's rows file; keys already written are skipped.
-        common: fields added to every row (code version, config hash).
-        progress: show a progress bar.
-    """
-    from tqdm.auto import tqdm
-
-    ks = {c.state_id: (c.demo, c.k) for c in plan.states}
-    todo = [j for j in oracle_suffix_jobs(plan) if not writer.has(row_key(j.key))]
-    rows = []
-    for j in tqdm(todo, desc="oracle suffix", disable=not progress, leave=False):
-        demo, k = ks[j.key["state_id"]]
-        rows.append({**run_open_loop(env, j, demos[demo].actions[k:]), **common})
-    return writer.append(rows)
+    """The perturbed expert-suffix oracle (:func:`run_oracle` with ``oracle_suffix``)."""
+    return run_oracle(env, plan, demos, writer, common, "oracle_suffix", progress)

@@ -98,6 +98,7 @@ def stage_metrics(
     seed: int = 0,
     oracle: Sequence[dict] = (),
     expert_states: dict | None = None,
+    tracking: Sequence[dict] = (),
 ) -> dict:
     """Metrics of one stage's rows.
 
@@ -108,13 +109,22 @@ def stage_metrics(
         ``bootstrap`` (state/task-clustered CIs, paired deltas: tables.bootstrap_table),
         ``per_task`` (AUC per task over the full grid, fragile first), ``excluded_bounds``
         (per sigma, when ``n_candidates`` is given), ``oracle`` (Tables XI, XVII, when oracle
-        rows are given), ``scale_audit`` (with the manifold scale when ``expert_states``, a
-        (task, phase) -> (m, 7) arm-qpos mapping, is given), ``errors``.
+        rows are given; ``oracle_tracking`` likewise for the EEF-tracking oracle's rows),
+        ``scale_audit`` (with the manifold scale when ``expert_states``, a (task, phase) ->
+        (m, 7) arm-qpos mapping, is given), ``official_start_perturbed`` (sigma -> rate of the
+        ``start`` family), ``full_horizon`` (see :func:`full_horizon_metrics`), ``errors``.
     """
-    official = [r for r in rows if r["kind"] == "official_start"]
+    starts = [r for r in rows if r["kind"] == "official_start"]
+    official = [r for r in starts if float(r["sigma"]) == 0.0]
     crest = [r for r in rows if r["kind"] == "crest"]
     out: dict = {"official_start": _rate(official) if official else None}
+    perturbed = _by_sigma([r for r in starts if float(r["sigma"]) > 0.0])
+    if perturbed:
+        out["official_start_perturbed"] = {f"{s:g}": _rate(rs) for s, rs in perturbed.items()}
     out.update(curve_metrics(crest, auc_upper))
+    full = [r for r in rows if r["kind"] == "full_horizon"]
+    if full:
+        out["full_horizon"] = full_horizon_metrics(crest, full)
     out["errors"] = sum(r["status"] != "ok" for r in rows)
     if crest:
         out["bootstrap"] = _jsonable(bootstrap_table(crest, n_boot=n_boot, seed=seed))
@@ -123,6 +133,8 @@ def stage_metrics(
         out["scale_audit"] = _jsonable(scale_audit(crest, expert_states))
     if crest and oracle:
         out["oracle"] = oracle_metrics(crest, oracle, seed)
+    if crest and tracking:
+        out["oracle_tracking"] = oracle_metrics(crest, tracking, seed)
     if n_candidates and crest:
         bounds = {}
         for s, d in out["r_sigma"].items():
@@ -130,6 +142,28 @@ def stage_metrics(
             if d["n"] <= n_cand:
                 bounds[s] = excluded_state_bounds(d["k"], d["n"], n_cand)
         out["excluded_bounds"] = bounds
+    return out
+
+
+def _trial(r: dict) -> tuple:
+    """(state, sigma, seed index): the same perturbed start across row kinds."""
+    return r["state_id"], float(r["sigma"]), r["seed_index"]
+
+
+def full_horizon_metrics(crest: Sequence[dict], full: Sequence[dict]) -> dict:
+    """The full-horizon control next to the default horizon on the same (state, sigma, seed).
+
+    Returns:
+        sigma -> ``{"remaining": rate dict, "full": rate dict}`` over the jobs both ran.
+    """
+    full_keys = {_trial(r) for r in full}
+    both = [r for r in crest if _trial(r) in full_keys]
+    out = {}
+    for sigma, rs in _by_sigma(full).items():
+        out[f"{sigma:g}"] = {
+            "remaining": _rate([r for r in both if float(r["sigma"]) == sigma]),
+            "full": _rate(rs),
+        }
     return out
 
 
@@ -248,9 +282,16 @@ def run_metrics(
     """
     by_stage = {s: [r for r in rows if r["stage"] == s] for s in stages}
     oracle = [r for r in rows if r["kind"] == "oracle_suffix"]
+    tracking = [r for r in rows if r["kind"] == "oracle_tracking"]
     per = {
         s: stage_metrics(
-            by_stage[s], auc_upper, n_candidates, n_boot, oracle=oracle, expert_states=expert_states
+            by_stage[s],
+            auc_upper,
+            n_candidates,
+            n_boot,
+            oracle=oracle,
+            expert_states=expert_states,
+            tracking=tracking,
         )
         for s in stages
     }

@@ -176,6 +176,8 @@ def core_table(metrics: dict, info: dict) -> list[str]:
     cand, valid = info.get("candidates"), info.get("valid")
     lines = ["| lens | measurement | result |", "|---|---|---|"]
     lines.append(f"| Official start | base policy | {_pct(m['official_start'])} |")
+    for sig, d in m.get("official_start_perturbed", {}).items():
+        lines.append(f"| Official start, start sigma = {sig} | base policy | {_pct(d)} |")
     if cand:
         lines.append(f"| Validity | expert suffix | {valid}/{cand} ({100 * valid / cand:.1f}%) |")
         zt = info.get("zero_terminal", 0)
@@ -184,6 +186,15 @@ def core_table(metrics: dict, info: dict) -> list[str]:
         label = "Matched clean" if sig == "0" else f"Joint sigma = {sig}"
         lines.append(f"| {label} | {m['states']} states | {_pct(d)} |")
     return lines
+
+
+def _full_horizon_cell(m: dict) -> str:
+    fh = m.get("full_horizon")
+    if not fh:
+        return "not run"
+    return "; ".join(
+        f"R_{s}: {_pct(d['remaining'])} -> {_pct(d['full'])} full" for s, d in fh.items()
+    )
 
 
 def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
@@ -211,7 +222,11 @@ def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
             auc,
             "loss not visible from official-start or clean",
         ),
-        ("Full-horizon control", "not run", "failures caused by too little suffix time"),
+        (
+            "Full-horizon control",
+            _full_horizon_cell(m),
+            "failures caused by too little suffix time",
+        ),
         (
             "Excluded-state bounds",
             "see below" if m.get("excluded_bounds") else "n/a",
@@ -260,6 +275,8 @@ def render_markdown(metrics: dict, info: dict) -> str:
                 task_table(metrics, s),
             ),
             ("Oracle-conditioned recovery", oracle_table(metrics, s)),
+            ("Tracking-oracle-conditioned recovery", oracle_table(metrics, s, "oracle_tracking")),
+            ("Full-horizon control", full_horizon_table(metrics, s)),
             ("Scale audit", scale_table(metrics, s)),
         ):
             if table:
@@ -364,13 +381,20 @@ def expert_states(path: Path) -> dict | None:
     return groups or None
 
 
-def oracle_table(metrics: dict, stage: str) -> list[str]:
-    """Policy recovery split by the open-loop expert-suffix oracle (Tables XI, XVII)."""
-    o = metrics["per_stage"][stage].get("oracle")
+ORACLE_NAMES = {"oracle": "perturbed expert suffix", "oracle_tracking": "EEF-tracking expert"}
+
+
+def oracle_table(metrics: dict, stage: str, key: str = "oracle") -> list[str]:
+    """Policy recovery split by an oracle (Tables XI, XVII).
+
+    ``key`` ``oracle`` is the open-loop expert suffix, ``oracle_tracking`` the demo-tracking
+    (IK/OSC) corrective expert.
+    """
+    o = metrics["per_stage"][stage].get(key)
     if not o:
         return []
     lines = [
-        "| sigma | oracle (perturbed expert suffix) | policy where oracle succeeds "
+        f"| sigma | oracle ({ORACLE_NAMES[key]}) | policy where oracle succeeds "
         "| policy where oracle fails | clean -> sigma drop on oracle-recoverable, task-clustered |",
         "|---|---|---|---|---|",
     ]
@@ -380,6 +404,17 @@ def oracle_table(metrics: dict, stage: str) -> list[str]:
             f"| {sig} | {_pct(o['oracle_rate'].get(sig))} | {_pct(d['oracle_success'])} | "
             f"{_pct(d['oracle_failure'])} | {_pp(drop) if drop else 'n/a'} |"
         )
+    return lines
+
+
+def full_horizon_table(metrics: dict, stage: str) -> list[str]:
+    """The default remaining-horizon rate next to the full-horizon control (Table VI)."""
+    fh = metrics["per_stage"][stage].get("full_horizon")
+    if not fh:
+        return []
+    lines = ["| sigma | remaining + buffer | full task horizon |", "|---|---|---|"]
+    for sig, d in fh.items():
+        lines.append(f"| {sig} | {_pct(d['remaining'])} | {_pct(d['full'])} |")
     return lines
 
 

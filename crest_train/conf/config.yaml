@@ -3,7 +3,7 @@ defaults:
   - crest_schema
   - task: lift
   - policy: crest_mlp
-  - audit: thin
+  - audit: crest
   - algo: dart
   - _self_
 

@@ -105,3 +105,54 @@ def test_full_horizon_mode_gives_the_task_horizon(setup):
     assert {j.meta["horizon_mode"] for j in jobs} == {"full"}
     short = audit_jobs(_plan(cands, verdicts), "s", "p")
     assert [j.horizon for j in short] == [c.remaining + 20 for c in kept for _ in range(2)]
+
+
+def test_full_horizon_control_jobs_rerun_clean_and_upper_sigma(setup):
+    from crest_train.audit.auditor import full_horizon_jobs
+
+    _, envs, cands, verdicts = setup
+    kept = [c for c, v in zip(cands, verdicts, strict=True) if v.verified]
+    plan = AuditPlan(kept, "robot_joint", [0.01, 0.03], 2, 20, 0, "h", task_horizon=150)
+    jobs = full_horizon_jobs(plan, "s", "p", upper=0.03)
+    assert {j.key["kind"] for j in jobs} == {"full_horizon"}
+    assert {j.sigma for j in jobs} == {0.0, 0.03} and {j.horizon for j in jobs} == {150}
+    assert len(jobs) == len(kept) * (1 + 2)
+    main = {
+        (j.key["state_id"], j.sigma, j.key["seed_index"]): j for j in audit_jobs(plan, "s", "p")
+    }
+    for j in jobs:  # same perturbation noise as the default-horizon job it controls
+        assert main[(j.key["state_id"], j.sigma, j.key["seed_index"])].noise_seed == j.noise_seed
+
+
+def test_perturbed_official_starts_change_only_the_start(setup):
+    from crest_train.app import official_starts
+    from crest_train.audit.auditor import official_start_jobs
+
+    _, envs, _, _ = setup
+    starts = official_starts(envs[0], 2, 100_000)
+    jobs = official_start_jobs(starts, "lift", 150, "s", "p", start_sigmas=[0.03], base_seed=0)
+    assert [(j.family, j.sigma) for j in jobs] == [("none", 0.0), ("start", 0.03)] * 2
+    outs = list(run_jobs(envs[:1], ZeroPolicy(), [jobs[0], jobs[1]], progress=False))
+    assert outs[0]["qpos_l2"] == 0.0 and 0.0 < outs[1]["qpos_l2"] < 0.3
+    assert outs[1]["family"] == "start" and outs[1]["noise_seed"] == jobs[1].noise_seed != 0
+
+
+def test_tracking_oracle_rows_join_policy_rows(setup, tmp_path):
+    from crest_train.audit.auditor import oracle_jobs, run_oracle
+
+    demos, envs, cands, verdicts = setup
+    plan = _plan(cands, verdicts)
+    w = RowWriter(tmp_path / "o.jsonl")
+    by_name = {d.name: d for d in demos}
+    n = run_oracle(envs[0], plan, by_name, w, {}, "oracle_tracking", progress=False)
+    assert n == len(oracle_jobs(plan, "oracle_tracking")) == 2 * len(plan.states)
+    rows = read_rows(tmp_path / "o.jsonl")
+    assert {r["kind"] for r in rows} == {"oracle_tracking"}
+    assert {r["policy_id"] for r in rows} == {"eef_tracking"}
+    clean = [r for r in rows if r["sigma"] == 0.0]
+    assert all(r["success"] for r in clean)  # on the demo itself it replays the suffix
+    assert run_oracle(envs[0], plan, by_name, w, {}, "oracle_tracking", progress=False) == 0
+    policy_keys = {
+        (j.key["state_id"], j.sigma, j.key["seed_index"]) for j in audit_jobs(plan, "s", "p")
+    }
+    assert {(r["state_id"], r["sigma"], r["seed_index"]) for r in rows} == policy_keys

@@ -143,3 +143,32 @@ def test_auc_gain_ci_identical_stages_is_zero_width():
     crest = [r for r in rows if r["kind"] == "crest"]
     ci = auc_gain_ci(crest, crest, 0.03)
     assert (ci["estimate"], ci["low"], ci["high"], ci["n"]) == (0.0, 0.0, 0.0, 20)
+
+
+def test_full_horizon_and_perturbed_starts_metrics_hand_computed():
+    rows = _rows("b", {0.0: 8, 0.03: 5}, 10)
+    for r in [r for r in rows if r["kind"] == "crest"]:  # full horizon: 9/10 clean, 7/10 at 0.03
+        full = {
+            **r,
+            "kind": "full_horizon",
+            "success": int(r["state_id"][1:]) < (9 if r["sigma"] == 0 else 7),
+        }
+        rows.append(full)
+    for i in range(10):  # start family at 0.02: 6/10
+        rows.append(
+            {
+                **rows[-1],
+                "kind": "official_start",
+                "state_id": f"start{i}",
+                "family": "start",
+                "sigma": 0.02,
+                "success": i < 6,
+            }
+        )
+    m = stage_metrics(rows, n_boot=200)
+    assert m["official_start"]["k"] == 9 and m["official_start"]["n"] == 10  # sigma 0 only
+    assert m["official_start_perturbed"]["0.02"]["k"] == 6
+    fh = m["full_horizon"]
+    assert (fh["0"]["remaining"]["k"], fh["0"]["full"]["k"]) == (8, 9)
+    assert (fh["0.03"]["remaining"]["k"], fh["0.03"]["full"]["k"]) == (5, 7)
+    assert m["r_sigma"]["0"]["k"] == 8  # full-horizon rows stay out of the main curve
