@@ -188,6 +188,7 @@ class TaskRun:
     resets: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)
     entries: list = field(default_factory=list)
+    reached: object = None
 
 
 class Runner:
@@ -299,6 +300,8 @@ class Runner:
                 tr.starts, env0.task, env0.horizon, stage, pid, a.start_sigmas, a.seed
             )
             jobs += audit_jobs(tr.plan, stage, pid)
+            if tr.reached is not None:
+                jobs += audit_jobs(tr.reached, stage, pid)
             if base and a.full_horizon:
                 jobs += full_horizon_jobs(tr.plan, stage, pid, a.auc_upper)
             desc = f"audit {stage}" + (f" {t}" if len(self.tasks) > 1 else "")
@@ -385,6 +388,28 @@ class Runner:
             return make_policy(p.type, url=p.url, instruction=p.instruction, n_envs=len(tr.envs))
         return make_policy(p.type)
 
+    def policy_reached(self, tr: TaskRun, policy) -> None:
+        """Harvest and verify the base policy's own held-out states; plan their audit."""
+        from crest_train.audit.policy_states import harvest, verify_reached
+        from crest_train.envs.experts import make_expert
+        from crest_train.policies.scripted import ScriptedPolicy
+
+        a = self.cfg.audit
+        cands = harvest(tr.envs, policy, tr.starts, a.phases, tr.envs[0].horizon)
+        verifier = ScriptedPolicy(lambda: make_expert(tr.task), tr.envs, "scripted_expert")
+        verdicts = verify_reached(tr.envs, verifier, cands, a.buffer_steps, a.zero_steps)
+        kept = [c for c, v in zip(cands, verdicts, strict=True) if v["verified"]]
+        tr.reached = replace(tr.plan, states=kept, split="policy_reached", kind="policy_reached")
+        counts = {
+            "candidates": len(cands),
+            "valid": sum(v["valid"] for v in verdicts),
+            "zero_terminal": sum(v["zero_terminal"] for v in verdicts),
+            "verified": len(kept),
+            "verifier": verifier.policy_id,
+        }
+        self.info.setdefault("policy_reached", {})[tr.task] = counts
+        (tr.dir / "policy_reached.json").write_text(json.dumps(verdicts, indent=1))
+
     def oracle(self) -> None:
         """The configured oracles on every task's audit set (policy-independent, once)."""
         from crest_train.audit.auditor import run_oracle
@@ -404,6 +429,9 @@ class Runner:
         self.setup()
         self.oracle()
         policies = {t: self.base_policy(tr) for t, tr in self.tasks.items()}
+        if self.cfg.audit.policy_reached:
+            for t, tr in self.tasks.items():
+                self.policy_reached(tr, policies[t])
         self._timed("0_base", lambda: self.audit("0_base", policies), t0)
         for i in range(1, self.cfg.stages + 1):
             ts = time.time()

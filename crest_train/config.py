@@ -141,6 +141,10 @@ class AuditConfig:
     oracles: list[str] = field(default_factory=lambda: ["oracle_suffix", "oracle_tracking"])
     """Policy-independent oracles run once from every perturbed audit state: the open-loop
     expert suffix and the demo-tracking (IK/OSC) corrective expert."""
+    policy_reached: bool = False
+    """Also audit states the base policy reaches on its successful official-start rollouts
+    (at ``phases`` of each rollout), kept where the scripted expert completes the task from
+    them: held-out states in no demo (rows of kind ``policy_reached``)."""
     zero_steps: int = 10
     official_starts: int = 50
     start_sigmas: list[float] = field(default_factory=lambda: [0.03])

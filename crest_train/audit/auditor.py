@@ -36,6 +36,7 @@ class AuditPlan:
         horizon_mode: ``remaining`` (default) or ``full`` (the task's whole horizon from every
             state: the paper's full-horizon control, Table VI).
         task_horizon: the task's horizon in control steps, for ``full``.
+        kind: the rows' kind: ``crest`` (demo states) or ``policy_reached``.
     """
 
     states: Sequence[Candidate]
@@ -48,6 +49,7 @@ class AuditPlan:
     split: str = "audit"
     horizon_mode: str = "remaining"
     task_horizon: int = 0
+    kind: str = "crest"
 
 
 def audit_jobs(plan: AuditPlan, stage: str, policy_id: str) -> list[Job]:
@@ -58,7 +60,7 @@ def audit_jobs(plan: AuditPlan, stage: str, policy_id: str) -> list[Job]:
         for sigma, seed_index in grid:
             key = {
                 "stage": stage,
-                "kind": "crest",
+                "kind": plan.kind,
                 "split": plan.split,
                 "state_id": c.state_id,
                 "family": plan.family,

@@ -112,7 +112,9 @@ def stage_metrics(
         rows are given; ``oracle_tracking`` likewise for the EEF-tracking oracle's rows),
         ``scale_audit`` (with the manifold scale when ``expert_states``, a (task, phase) ->
         (m, 7) arm-qpos mapping, is given), ``official_start_perturbed`` (sigma -> rate of the
-        ``start`` family), ``full_horizon`` (see :func:`full_horizon_metrics`), ``errors``.
+        ``start`` family), ``full_horizon`` (see :func:`full_horizon_metrics`),
+        ``policy_reached`` (R_sigma and AUC of the policy-reached held-out states, as
+        :func:`curve_metrics`), ``errors``.
     """
     starts = [r for r in rows if r["kind"] == "official_start"]
     official = [r for r in starts if float(r["sigma"]) == 0.0]
@@ -122,6 +124,9 @@ def stage_metrics(
     if perturbed:
         out["official_start_perturbed"] = {f"{s:g}": _rate(rs) for s, rs in perturbed.items()}
     out.update(curve_metrics(crest, auc_upper))
+    reached = [r for r in rows if r["kind"] == "policy_reached"]
+    if reached:
+        out["policy_reached"] = curve_metrics(reached, auc_upper)
     full = [r for r in rows if r["kind"] == "full_horizon"]
     if full:
         out["full_horizon"] = full_horizon_metrics(crest, full)

@@ -277,6 +277,7 @@ def render_markdown(metrics: dict, info: dict) -> str:
             ("Oracle-conditioned recovery", oracle_table(metrics, s)),
             ("Tracking-oracle-conditioned recovery", oracle_table(metrics, s, "oracle_tracking")),
             ("Full-horizon control", full_horizon_table(metrics, s)),
+            ("Policy-reached held-out states", reached_table(metrics, s, info)),
             ("Scale audit", scale_table(metrics, s)),
         ):
             if table:
@@ -404,6 +405,29 @@ def oracle_table(metrics: dict, stage: str, key: str = "oracle") -> list[str]:
             f"| {sig} | {_pct(o['oracle_rate'].get(sig))} | {_pct(d['oracle_success'])} | "
             f"{_pct(d['oracle_failure'])} | {_pp(drop) if drop else 'n/a'} |"
         )
+    return lines
+
+
+def reached_table(metrics: dict, stage: str, info: dict) -> list[str]:
+    """R_sigma on the states the base policy reached itself (verified by the scripted expert)."""
+    pr = metrics["per_stage"][stage].get("policy_reached")
+    if not pr:
+        return []
+    counts = info.get("policy_reached", {})
+    lines = [
+        "Harvested / verifier-valid / zero-terminal / kept per task: "
+        + ", ".join(
+            f"{t} {c['candidates']}/{c['valid']}/{c['zero_terminal']}/{c['verified']}"
+            for t, c in counts.items()
+        ),
+        "",
+        "| sigma | R_sigma | Wilson 95% |",
+        "|---|---|---|",
+    ]
+    for sig, d in pr["r_sigma"].items():
+        lines.append(f"| {sig} | {_pct(d)} | {_ci(d)} |")
+    if "auc" in pr:
+        lines += ["", f"AUC[0, {metrics['auc_upper']:g}] = {pr['auc']:.3f}"]
     return lines
 
 

@@ -12,3 +12,4 @@ official_starts: 50
 full_horizon: true
 oracles: [oracle_suffix, oracle_tracking]
 start_sigmas: [0.01, 0.03]  # the paper's start slice: sigma {0, 0.01, 0.03}
+policy_reached: true  # the paper's policy-reached held-out probe

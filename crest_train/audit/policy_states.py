@@ -1,0 +1,115 @@
+"""Policy-reached held-out states (CREST §V "a stronger probe").
+
+States the audited policy itself reaches on its way to a *successful* official-start rollout,
+so they are in no demo and in no training data. Each is kept only when a verifier completes the
+task from it (the task's scripted expert, closed loop) and zero actions do not (the zero-action
+sanity control); the kept ones are audited like demo states, as rows of kind
+``policy_reached``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from crest_train.audit.candidates import Candidate
+from crest_train.audit.rollout import Job, run_jobs
+from crest_train.envs.base import SimEnv, SimState
+from crest_train.policies.base import Policy
+
+
+def _stack(obs: Sequence[dict]) -> dict[str, np.ndarray]:
+    return {k: np.stack([o[k] for o in obs]).astype(np.float32) for k in obs[0]}
+
+
+def rollout_snapshots(
+    envs: Sequence[SimEnv], policy: Policy, starts: Sequence[SimState], horizon: int
+) -> list[tuple[int, list[SimState]]]:
+    """Roll ``policy`` from each start (in lockstep batches of ``len(envs)``).
+
+    Returns:
+        Per start: (success step t* or -1, snapshots before each executed action, up to t*).
+    """
+    out = []
+    for i0 in range(0, len(starts), len(envs)):
+        chunk = starts[i0 : i0 + len(envs)]
+        obs = [env.restore(s) for env, s in zip(envs, chunk, strict=False)]
+        snaps: list[list[SimState]] = [[] for _ in chunk]
+        done = [-1] * len(chunk)
+        policy.reset(len(chunk))
+        for t in range(horizon):
+            alive = [i for i in range(len(chunk)) if done[i] < 0]
+            if not alive:
+                break
+            actions = policy.act(_stack(obs))
+            for i in alive:
+                snaps[i].append(envs[i].snapshot())
+                obs[i] = envs[i].step(actions[i])
+                if envs[i].success():
+                    done[i] = t + 1
+        out += list(zip(done, snaps, strict=True))
+    return out
+
+
+def harvest(
+    envs: Sequence[SimEnv],
+    policy: Policy,
+    starts: Sequence[tuple[int, SimState]],
+    phases: Sequence[float],
+    horizon: int,
+) -> list[Candidate]:
+    """Candidates at phase tau of each successful policy rollout (k = floor(tau * t*)).
+
+    ``state_id`` is ``<task>/policy_seed<seed>/tau<phase>``; ``remaining`` is t* - k, the
+    policy's own remaining steps.
+    """
+    task = envs[0].task
+    rolled = rollout_snapshots(envs, policy, [s for _, s in starts], horizon)
+    cands = []
+    for (seed, _), (t_star, snaps) in zip(starts, rolled, strict=True):
+        if t_star < 0:
+            continue
+        for phase in sorted(phases):
+            k = math.floor(phase * t_star)
+            sid = f"{task}/policy_seed{seed}/tau{phase:g}"
+            cands.append(Candidate(sid, task, f"policy_seed{seed}", phase, k, t_star - k, snaps[k]))
+    return cands
+
+
+def _jobs(cands: Sequence[Candidate], horizon) -> list[Job]:
+    return [Job({"state_id": c.state_id}, c.state, "none", 0.0, 0, horizon(c), {}) for c in cands]
+
+
+def verify_reached(
+    envs: Sequence[SimEnv],
+    verifier: Policy,
+    cands: Sequence[Candidate],
+    buffer_steps: int,
+    zero_steps: int = 10,
+) -> list[dict]:
+    """Verifier success (within remaining + buffer steps) and zero-action sanity per candidate.
+
+    Returns:
+        One dict per candidate: ``state_id``, ``valid``, ``zero_terminal``, ``verifier``
+        (its policy id), ``verified``.
+    """
+    from crest_train.policies.zero import ZeroPolicy
+
+    valid = run_jobs(envs, verifier, _jobs(cands, lambda c: c.remaining + buffer_steps), "", False)
+    zero = run_jobs(envs, ZeroPolicy(), _jobs(cands, lambda c: zero_steps), "", False)
+    out = []
+    for c, v, z in zip(cands, valid, zero, strict=True):
+        ok = v["status"] == "ok" and v["success"]
+        trivial = z["status"] == "ok" and z["success"]
+        out.append(
+            {
+                "state_id": c.state_id,
+                "valid": bool(ok),
+                "zero_terminal": bool(trivial),
+                "verifier": verifier.policy_id,
+                "verified": bool(ok and not trivial),
+            }
+        )
+    return out
