@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crest_train.config import Config
+from crest_train.config import Config, InputError
 
 
 def code_version() -> str:
@@ -83,7 +83,9 @@ def _generate_into(cfg: Config, task: str, make_env, path: Path, progress: bool)
     if (
         d.cache and not d.variation and not cfg.task.horizon
     ):  # the cache holds default-horizon demos
-        shutil.copyfile(cached_demos(task, n, d.seed, progress=progress), path)
+        tmp = path.with_suffix(".hdf5.partial")
+        shutil.copyfile(cached_demos(task, n, d.seed, progress=progress), tmp)
+        tmp.replace(path)  # atomic: a killed copy never leaves a half demo file
         return
     demos = generate_demos(
         make_env, make_expert(task), n, d.seed, progress=progress, expert_for_seed=varied
@@ -97,28 +99,49 @@ def prepare_demos(cfg: Config, task: str, make_env, task_dir: Path, progress: bo
     """The task's demos (a user file, or scripted ones in ``task_dir``), split train / audit.
 
     Raises:
-        ValueError: the file holds fewer demos than ``n_train + n_audit`` or another task's.
+        InputError: the file is missing, unreadable or not robomimic, records another task or
+            an unsupported env, holds fewer demos than ``n_train + n_audit``, an empty demo or
+            actions of the wrong dimension.
     """
-    from crest_train.datasets.robomimic_hdf5 import read_demos, read_env_args
-    from crest_train.envs.tasks import spec_for_env_name
-
     d = cfg.demos
     n = d.n_train + d.n_audit
     if d.path:
         path = Path(d.path)
-        file_task = spec_for_env_name(read_env_args(path)["env_name"]).name
-        if file_task != task:
-            raise ValueError(f"{path}: demos of task '{file_task}', but task.name is '{task}'")
     else:
         path = task_dir / "demos.hdf5"
         if not path.exists():
             _generate_into(cfg, task, make_env, path, progress)
-    demos = read_demos(path)
+    demos = read_checked_demos(path, task, make_env().action_dim)
     if len(demos) < n or (not d.path and len(demos) != n):
-        raise ValueError(
+        raise InputError(
             f"{path}: has {len(demos)} demos, config asks for demos.n_train + demos.n_audit = {n}"
         )
     return demos[: d.n_train], demos[d.n_train : n]
+
+
+def read_checked_demos(path: Path, task: str, action_dim: int) -> list:
+    """All demos of a robomimic file, checked against the task; one-line errors naming it."""
+    from crest_train.datasets.robomimic_hdf5 import read_demos, read_env_args
+    from crest_train.envs.tasks import spec_for_env_name
+
+    try:
+        env_args = read_env_args(path)
+        file_task = spec_for_env_name(env_args["env_name"]).name
+        demos = read_demos(path)
+    except (OSError, KeyError, ValueError) as exc:
+        msg = str(exc).splitlines()[0].strip("'\"")
+        raise InputError(msg if str(path) in msg else f"{path}: {msg}") from None
+    if file_task != task:
+        raise InputError(f"{path}: demos of task '{file_task}', but task.name is '{task}'")
+    for demo in demos:
+        if demo.length == 0:
+            raise InputError(f"{path}: data/{demo.name} is empty (no actions)")
+        if demo.actions.ndim != 2 or demo.actions.shape[1] != action_dim:
+            raise InputError(
+                f"{path}: data/{demo.name}/actions has shape {demo.actions.shape}, the task's "
+                f"actions are ({action_dim},)"
+            )
+    return demos
 
 
 def verified_set(env, demos, phases, zero_steps, progress: bool = True):

@@ -33,10 +33,15 @@ def run_from_hydra(cfg: DictConfig, command: str) -> float | None:
 
     torch.set_num_threads(1)
     from crest_train.app import Runner
+    from crest_train.config import InputError
     from crest_train.logging_wandb import start_wandb
 
     wb = start_wandb(obj, run_dir)
-    metrics = Runner(obj, run_dir, command).run()
+    try:
+        metrics = Runner(obj, run_dir, command).run()
+    except InputError as exc:
+        print(f"crest_train: {str(exc).splitlines()[0]}", file=sys.stderr)
+        raise SystemExit(2) from None
     if wb is not None:
         for i, s in enumerate(metrics["stages"]):
             m = metrics["per_stage"][s]

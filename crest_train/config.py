@@ -12,6 +12,10 @@ from dataclasses import dataclass, field
 from hydra.core.config_store import ConfigStore
 
 
+class InputError(ValueError):
+    """A user input (a file, a field, a policy) the run cannot use; the CLI prints one line."""
+
+
 def _check(cond: bool, field_name: str, msg: str) -> None:
     if not cond:
         raise ValueError(f"config error: {field_name}: {msg}")
