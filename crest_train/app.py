@@ -172,6 +172,7 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
 
     if ckpt.exists():
         return load_policy(str(ckpt))
+    t0 = time.time()
     data = bc_arrays(train_demos, (STATE_KEY, ENV_STATE_KEY))
     policy = make_policy(cfg.policy.type, data=data, seed=cfg.seed, **cfg.policy.overrides)
     train_bc(
@@ -184,6 +185,14 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
         progress=progress,
     )
     policy.save(ckpt)
+    record = {
+        "train_time_s": time.time() - t0,
+        "bc_steps": cfg.policy.bc_steps,
+        "batch_size": cfg.policy.batch_size,
+        "frames": int(data["action"].shape[0]),
+        "demos": len(train_demos),
+    }
+    ckpt.with_suffix(".train.json").write_text(json.dumps(record))
     return policy
 
 
@@ -402,9 +411,12 @@ class Runner:
         if p.checkpoint:
             return load_policy(p.checkpoint_for(tr.task))
         if p.trainable:
-            return train_base(
-                self.cfg, tr.train_demos, tr.dir / "checkpoints" / "0_base", self.progress
-            )
+            ckpt = tr.dir / "checkpoints" / "0_base"
+            policy = train_base(self.cfg, tr.train_demos, ckpt, self.progress)
+            record = ckpt.with_suffix(".train.json")
+            if record.exists():
+                self.info.setdefault("base_training", {})[tr.task] = json.loads(record.read_text())
+            return policy
         if p.type == "expert":
             return make_policy("expert", envs=tr.envs)
         if p.type in ("remote", "openvla_oft_remote"):

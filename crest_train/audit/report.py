@@ -258,6 +258,15 @@ def render_markdown(metrics: dict, info: dict) -> str:
         f"{100 * metrics['clean_tol']:g} points of the base stage.",
         "",
     ]
+    if info.get("base_training"):
+        out += ["## Base policy training", "", "| task | demos | frames | BC steps | time (s) |"]
+        out += ["|---|---|---|---|---|"]
+        for t, r in info["base_training"].items():
+            out.append(
+                f"| {t} | {r['demos']} | {r['frames']} | {r['bc_steps']} | "
+                f"{r['train_time_s']:.0f} |"
+            )
+        out.append("")
     if metrics.get("per_task_stages"):
         out += ["## Per task", ""] + per_task_stage_table(metrics) + [""]
     out += ["## Core audit (base stage)", ""] + core_table(metrics, info) + [""]
