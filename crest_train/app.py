@@ -49,9 +49,15 @@ def code_version() -> str:
 def config_hash(cfg: Config) -> str:
     """12 hex digits of the resolved config (JSON, sorted keys).
 
-    Fields that cannot change a row (progress bars, wandb logging) are left out.
+    Fields that cannot change a row (progress bars, wandb logging, where rollouts step) are
+    left out.
     """
     fields = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "wandb")}
+    fields["audit"] = {
+        k: v
+        for k, v in fields["audit"].items()
+        if k not in ("executor", "n_workers", "ray_address")
+    }
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -221,6 +227,27 @@ class TaskRun:
     counts: dict = field(default_factory=dict)
     entries: list = field(default_factory=list)
     reached: object = None
+    pool: object = None
+    """The audit's env pool (``audit.executor`` other than serial), built on first use."""
+
+    def rollout_envs(self, a) -> object:
+        """Where audit rollouts step: the in-process envs, or the executor's pool."""
+        if a.executor == "serial":
+            return self.envs
+        if self.pool is None:
+            from crest_train.audit.executor import make_env_pool
+
+            kw = {"init_kwargs": {"address": a.ray_address}} if a.ray_address else {}
+            self.pool = make_env_pool(a.executor, self.make_env, a.n_envs, a.n_workers, **kw)
+        return self.pool
+
+    def close(self) -> None:
+        """Close the envs and the pool."""
+        for env in self.envs:
+            env.close()
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
 
 
 class Runner:
@@ -461,24 +488,24 @@ class Runner:
         from crest_train.audit.report import build_report
 
         t0 = time.time()
-        self.setup()
-        self.oracle()
-        policies = {t: self.base_policy(tr) for t, tr in self.tasks.items()}
-        if self.cfg.audit.policy_reached:
-            for t, tr in self.tasks.items():
-                self.policy_reached(tr, policies[t])
-        self._timed("0_base", lambda: self.audit("0_base", policies), t0)
-        for i in range(1, self.cfg.stages + 1):
-            ts = time.time()
-            name, policies = self.stage(i, policies)
-            self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
+        try:
+            self.setup()
+            self.oracle()
+            policies = {t: self.base_policy(tr) for t, tr in self.tasks.items()}
+            if self.cfg.audit.policy_reached:
+                for t, tr in self.tasks.items():
+                    self.policy_reached(tr, policies[t])
+            self._timed("0_base", lambda: self.audit("0_base", policies), t0)
+            for i in range(1, self.cfg.stages + 1):
+                ts = time.time()
+                name, policies = self.stage(i, policies)
+                self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
+        finally:
+            for tr in self.tasks.values():
+                tr.close()
         self.info["wall_time_s"] = time.time() - t0
         (self.run_dir / "run_info.json").write_text(json.dumps(self.info, indent=2))
-        metrics = build_report(self.run_dir)
-        for tr in self.tasks.values():
-            for env in tr.envs:
-                env.close()
-        return metrics
+        return build_report(self.run_dir)
 
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()

@@ -129,7 +129,7 @@ class PolicyConfig:
 
 @dataclass
 class AuditConfig:
-    """The thin CREST audit (sigma in the family's unit: rad for robot_joint)."""
+    """The CREST audit (sigma in the family's unit: rad for robot_joint)."""
 
     phases: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75])
     family: str = "robot_joint"
@@ -158,6 +158,13 @@ class AuditConfig:
     auc_upper: float = 0.03
     clean_tol: float = 0.02
     n_envs: int = 8
+    executor: str = "serial"
+    """Where audit rollouts step: ``serial`` (this process), ``process`` (``n_workers``
+    worker processes) or ``ray`` (Ray actors; ``ray_address`` or a local ``ray.init``). The
+    policy always acts in this process on the whole batch, so every executor gives the same
+    rows."""
+    n_workers: int = 2
+    ray_address: str | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -199,6 +206,8 @@ class AuditConfig:
         )
         _check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
         _check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
+        _check_name("audit.executor", self.executor, ["process", "ray", "serial"])
+        _check(self.n_workers >= 1, "audit.n_workers", f"must be >= 1, got {self.n_workers}")
         _check(
             self.horizon_mode in ("remaining", "full"),
             "audit.horizon_mode",
@@ -310,6 +319,11 @@ class Config:
             self.stages == 0 or self.policy.trainable,
             "stages",
             f"policy '{self.policy.type}' cannot be trained; use stages=0 (audit only)",
+        )
+        _check(
+            self.audit.executor == "serial" or self.policy.type != "expert",
+            "audit.executor",
+            "policy 'expert' reads the env's state: it needs audit.executor=serial",
         )
 
 

@@ -135,7 +135,7 @@ def full_horizon_jobs(plan: AuditPlan, stage: str, policy_id: str, upper: float)
 
 
 def run_and_record(
-    envs: Sequence[SimEnv],
+    envs,
     policy: Policy,
     jobs: Sequence[Job],
     writer: RowWriter,
@@ -145,13 +145,20 @@ def run_and_record(
 ) -> int:
     """Run the jobs not yet in ``writer`` and append their rows (+ ``common`` fields).
 
+    ``envs`` is a list of envs (in-process) or an env pool (``crest_train.audit.executor``).
+
     Returns:
         Number of rows written now (0 when everything was already there: a resume).
     """
-    todo = [j for j in jobs if not writer.has(row_key(j.key))]
     written = 0
     batch: list[dict] = []
-    for out in run_jobs(envs, policy, todo, desc=desc, progress=progress):
+
+    def done(job: Job) -> bool:
+        return writer.has(row_key(job.key))
+
+    # The full job list with a ``done`` check (not a filtered list): batches keep the make-up
+    # of an uninterrupted run, so a resumed run's policy sees the same batches.
+    for out in run_jobs(envs, policy, jobs, desc=desc, progress=progress, done=done):
         batch.append({**out, **common})
         if len(batch) >= len(envs):
             written += writer.append(batch)

@@ -1,14 +1,20 @@
 """One batched rollout loop: (start state, perturbation, seed) jobs in, outcome dicts out.
 
-Envs step in lockstep so the policy sees one batch (B, D) per control step, LeRobot-style. A job
-that raises or goes numerically unstable ends as ``status="error"`` with its reason: never a
-silent success or failure.
+Envs step in lockstep so the policy sees one batch (B, D) per control step, LeRobot-style. The
+envs are either a plain list (in this process) or an env pool whose envs live in worker
+processes or Ray actors (``crest_train.audit.executor``): the loop, the batch composition and
+the policy calls (one per control step, in this process) are the same, so the rows are too.
+
+A job that raises or goes numerically unstable (non-finite qpos, or a MuJoCo instability
+warning: bad qpos / qvel / qacc / ctrl, after which MuJoCo silently resets the state) ends as
+``status="error"`` with its reason: never a silent success or failure.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -16,6 +22,10 @@ from tqdm.auto import tqdm
 from crest_train.audit.perturbations import make_perturbation
 from crest_train.envs.base import Observation, SimEnv, SimState
 from crest_train.policies.base import Policy
+
+INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
+"""MuJoCo warnings that mean the simulation went unstable (``mj_step`` resets the data after
+a bad qpos / qvel / qacc unless autoreset is disabled, so qpos alone would look fine)."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +51,45 @@ class Job:
     meta: dict = field(default_factory=dict)
 
 
+StartResult = tuple[Observation | None, dict]
+"""What starting a job gives: the first observation (None if the start failed) and the outcome
+fields it sets (the perturbation's measurements and ``success``, or ``status`` / ``error``)."""
+
+StepResult = tuple[Observation | None, bool, str]
+"""What one control step gives: the observation (None if ``step`` raised), whether the task
+predicate holds, and the error (``""`` if none; the step counts when the observation is set)."""
+
+
+@runtime_checkable
+class EnvBackend(Protocol):
+    """What :func:`run_batch` needs from its envs: env ``i`` runs ``jobs[i]`` of a batch."""
+
+    def __len__(self) -> int:
+        """Number of envs (the batch size)."""
+        ...
+
+    def start(self, jobs: Sequence[Job]) -> list[StartResult]:
+        """Start ``jobs[i]`` on env ``i`` (restore, perturb, first observation).
+
+        A job's own failure is an error result, never an exception.
+        """
+        ...
+
+    def step(self, indices: Sequence[int], actions: Sequence[np.ndarray], t: int) -> list:
+        """Step env ``indices[j]`` with ``actions[j]`` (control step ``t``).
+
+        Returns one :data:`StepResult` per index, in order.
+        """
+        ...
+
+    def close(self) -> None:
+        """Release the envs."""
+        ...
+
+
 def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
     env.restore(job.start)
+    clear_instability_warnings(env)
     if job.family == "none" or job.sigma == 0.0:
         from crest_train.audit.fidelity import no_change
 
@@ -55,33 +102,142 @@ def _stack(obs: Sequence[Observation]) -> dict[str, np.ndarray]:
     return {k: np.stack([o[k] for o in obs]).astype(np.float32) for k in obs[0]}
 
 
+def _mj_data(env: SimEnv):
+    """The env's raw ``mujoco.MjData`` if it has one (robosuite's ``env.sim.data._data``)."""
+    data = getattr(getattr(env, "sim", None), "data", None)
+    data = getattr(data, "_data", data)
+    return data if hasattr(data, "warning") else None
+
+
+def clear_instability_warnings(env: SimEnv) -> None:
+    """Zero MuJoCo's instability warning counters (they count since the data was made)."""
+    data = _mj_data(env)
+    if data is None:
+        return
+    import mujoco
+
+    for name in INSTABILITY_WARNINGS:
+        data.warning[getattr(mujoco.mjtWarning, name)].number = 0
+
+
 def _unstable(env: SimEnv) -> str | None:
     q = env.qpos()
     if not np.all(np.isfinite(q)):
         return "non-finite qpos"
+    data = _mj_data(env)
+    if data is None:
+        return None
+    import mujoco
+
+    for name in INSTABILITY_WARNINGS:
+        w = data.warning[getattr(mujoco.mjtWarning, name)]
+        if w.number:
+            what = name.removeprefix("mjWARN_").lower()
+            return (
+                f"MuJoCo instability warning: {what} at index {w.lastinfo} "
+                f"({w.number}x; the state was reset by MuJoCo)"
+            )
     return None
 
 
-def run_batch(envs: Sequence[SimEnv], policy: Policy, jobs: Sequence[Job]) -> list[dict]:
+def start_env(env: SimEnv, job: Job) -> StartResult:
+    """Restore and perturb ``env`` for ``job``; an exception or instability is an error result."""
+    fields: dict = {}
+    try:
+        o, measures = _start(env, job)
+        fields.update(measures)
+        reason = _unstable(env)
+        if reason:
+            raise FloatingPointError(reason)
+        fields["success"] = bool(env.success())
+    except Exception as exc:  # a crash is an error row, reported and counted
+        fields.update(status="error", error=f"start: {type(exc).__name__}: {exc}")
+        return None, fields
+    return o, fields
+
+
+def step_env(env: SimEnv, action: np.ndarray, t: int) -> StepResult:
+    """One control step of ``env``; an exception or instability is an error result."""
+    try:
+        o = env.step(action)
+    except Exception as exc:
+        return None, False, f"step {t}: {type(exc).__name__}: {exc}"
+    try:
+        reason = _unstable(env)
+        if reason:
+            raise FloatingPointError(reason)
+        return o, bool(env.success()), ""
+    except Exception as exc:
+        return o, False, f"step {t}: {type(exc).__name__}: {exc}"
+
+
+class LocalEnvs:
+    """A list of envs in this process behind :class:`EnvBackend` (the default, serial path).
+
+    Args:
+        envs: the envs; they stay the caller's (``close`` closes them).
+    """
+
+    def __init__(self, envs: Sequence[SimEnv]):
+        self.envs = list(envs)
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def start(self, jobs: Sequence[Job]) -> list[StartResult]:
+        """Start ``jobs[i]`` on env ``i``, one after the other."""
+        return [start_env(env, job) for env, job in zip(self.envs, jobs, strict=False)]
+
+    def step(
+        self, indices: Sequence[int], actions: Sequence[np.ndarray], t: int
+    ) -> list[StepResult]:
+        """Step the given envs one after the other."""
+        return [step_env(self.envs[i], a, t) for i, a in zip(indices, actions, strict=True)]
+
+    def close(self) -> None:
+        """Close every env."""
+        for env in self.envs:
+            env.close()
+
+    def __enter__(self) -> LocalEnvs:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def as_backend(envs: Sequence[SimEnv] | EnvBackend) -> EnvBackend:
+    """An env pool as is; a plain sequence of envs wrapped in :class:`LocalEnvs`."""
+    if isinstance(envs, EnvBackend):
+        return envs
+    return LocalEnvs(envs)
+
+
+def run_batch(
+    envs: Sequence[SimEnv] | EnvBackend, policy: Policy, jobs: Sequence[Job]
+) -> list[dict]:
     """Run ``len(jobs) <= len(envs)`` rollouts in lockstep; one outcome dict per job.
+
+    Args:
+        envs: a list of envs (stepped here, one after the other) or an env pool
+            (``crest_train.audit.executor``: envs stepped in parallel in workers).
+        policy: called once per control step on the whole batch (B = ``len(jobs)``), here.
+        jobs: ``jobs[i]`` runs on env ``i``.
 
     Outcome: the job's key and meta, plus ``success`` (bool, predicate fired before the
     horizon), ``steps`` (int), ``status`` (``ok`` / ``error``), ``error`` (str), ``noise_seed``,
     ``horizon`` and the perturbation's measurements.
     """
+    backend = as_backend(envs)
+    if len(jobs) > len(backend):
+        raise ValueError(f"{len(jobs)} jobs for {len(backend)} envs")
     n = len(jobs)
     outs: list[dict] = []
-    obs: list[Observation] = []
-    for env, job in zip(envs, jobs, strict=False):
+    obs: list[Observation | None] = []
+    for job, (o, fields) in zip(jobs, backend.start(jobs), strict=True):
         out = {**job.key, **job.meta, "noise_seed": job.noise_seed, "horizon": job.horizon}
         out.update(success=False, steps=0, status="ok", error="")
-        try:
-            o, measures = _start(env, job)
-            out.update(measures)
-            out["success"] = bool(env.success())
-        except Exception as exc:  # a crash is an error row, reported and counted
-            o = None
-            out.update(status="error", error=f"start: {type(exc).__name__}: {exc}")
+        out.update(fields)
         outs.append(out)
         obs.append(o)
     alive = [o["status"] == "ok" and not o["success"] for o in outs]
@@ -92,22 +248,25 @@ def run_batch(envs: Sequence[SimEnv], policy: Policy, jobs: Sequence[Job]) -> li
             break
         batch = _stack([o if o is not None else template for o in obs])
         actions = policy.act(batch)
+        idx = []
         for i in range(n):
             if not alive[i] or t >= jobs[i].horizon:
                 alive[i] = False
                 continue
-            try:
-                obs[i] = envs[i].step(actions[i])
+            idx.append(i)
+        if not idx:
+            continue
+        for i, (o, success, error) in zip(
+            idx, backend.step(idx, [actions[i] for i in idx], t), strict=True
+        ):
+            if o is not None:
+                obs[i] = o
                 outs[i]["steps"] = t + 1
-                reason = _unstable(envs[i])
-                if reason:
-                    raise FloatingPointError(reason)
-                if envs[i].success():
-                    outs[i]["success"] = True
-                    alive[i] = False
-            except Exception as exc:
-                outs[i].update(status="error", error=f"step {t}: {type(exc).__name__}: {exc}")
-                outs[i]["success"] = False
+            if error:
+                outs[i].update(status="error", error=error, success=False)
+                alive[i] = False
+            elif success:
+                outs[i]["success"] = True
                 alive[i] = False
     return outs
 
@@ -118,15 +277,31 @@ def _chunks(jobs: Sequence[Job], size: int) -> Iterator[Sequence[Job]]:
 
 
 def run_jobs(
-    envs: Sequence[SimEnv],
+    envs: Sequence[SimEnv] | EnvBackend,
     policy: Policy,
     jobs: Sequence[Job],
     desc: str = "rollouts",
     progress: bool = True,
+    done: Callable[[Job], bool] | None = None,
 ) -> Iterator[dict]:
-    """Run all jobs in batches of ``len(envs)``, yielding outcomes as each batch finishes."""
-    bar = tqdm(total=len(jobs), desc=desc, disable=not progress, leave=False)
-    for chunk in _chunks(jobs, len(envs)):
+    """Run all jobs in batches of ``len(envs)``, yielding outcomes as each batch finishes.
+
+    Args:
+        envs: a list of envs or an env pool (see :func:`run_batch`).
+        policy: the batched policy.
+        jobs: the jobs, batched in order.
+        desc: progress bar label.
+        progress: show a progress bar.
+        done: with it, ``jobs`` is the full job list and a batch whose jobs are all done is
+            skipped; a batch with any job left runs whole (its done jobs' outcomes are yielded
+            too, for the caller to drop), so batch composition never depends on what an
+            interrupted run had finished.
+    """
+    chunks = list(_chunks(jobs, len(envs)))
+    if done is not None:
+        chunks = [c for c in chunks if not all(done(j) for j in c)]
+    bar = tqdm(total=sum(map(len, chunks)), desc=desc, disable=not progress, leave=False)
+    for chunk in chunks:
         outs = run_batch(envs, policy, chunk)
         bar.update(len(chunk))
         yield from outs
@@ -144,6 +319,9 @@ def run_open_loop(env: SimEnv, job: Job, actions: np.ndarray) -> dict:
     try:
         _, measures = _start(env, job)
         out.update(measures)
+        reason = _unstable(env)
+        if reason:
+            raise FloatingPointError(reason)
         out["success"] = bool(env.success())
         for t, action in enumerate(actions):
             if out["success"]:

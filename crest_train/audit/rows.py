@@ -74,16 +74,41 @@ class RowWriter:
         return key in self.keys
 
     def append(self, rows: Iterable[dict]) -> int:
-        """Append new rows (skipping known keys); returns how many were written."""
-        n = 0
-        with self.path.open("a") as f:
-            for row in rows:
-                k = row_key(row)
-                if k in self.keys:
-                    continue
-                f.write(json.dumps(row, sort_keys=True) + "\n")
-                self.keys.add(k)
-                n += 1
+        """Append new rows (skipping known keys) durably; returns how many were written.
+
+        The batch goes out in one ``write`` and is flushed and fsynced before this returns (the
+        directory too, when the file is new), so a batch is on disk once ``append`` returns; a
+        kill mid-write leaves at most a torn last line, cut on the next open.
+        """
+        lines: list[str] = []
+        keys: set[tuple] = set()
+        for row in rows:
+            k = row_key(row)
+            if k in self.keys or k in keys:
+                continue
+            lines.append(json.dumps(row, sort_keys=True) + "\n")
+            keys.add(k)
+        new = not self.path.exists()
+        with self.path.open("ab") as f:
+            if lines:
+                f.write("".join(lines).encode())
             f.flush()
             os.fsync(f.fileno())
-        return n
+        if new:
+            _fsync_dir(self.path.parent)
+        self.keys.update(keys)
+        return len(lines)
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a new file's directory entry durable (fsync the directory; no-op if unsupported)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

@@ -1,0 +1,446 @@
+"""Where the rollout envs live: this process, worker processes, or Ray actors.
+
+Every pool holds ``n_envs`` envs of one task, built by a picklable ``make_env`` (e.g.
+``functools.partial(crest_train.app.make_task_env, task, horizon)``), and offers what
+``crest_train.audit.rollout.run_batch`` needs (``EnvBackend``): start jobs on envs 0..B-1 and
+step a subset of envs with given actions. The policy stays in the calling process and sees one
+(B, D) batch per control step whatever the pool, so the batches, and therefore the rows, are
+those of the serial path.
+
+Env ``i`` lives on worker ``i % n_workers``, so a partial last batch still spreads over all
+workers. A job that raises or goes unstable inside a worker is an error result for that job
+only (``start_env`` / ``step_env`` catch it there); a worker that dies (killed, out of memory)
+raises :class:`WorkerDied` in the calling process, and the pool is then closed.
+
+- ``serial``: :class:`SerialEnvPool`, the envs in this process (the default path).
+- ``process``: :class:`EnvPool`, ``multiprocessing`` workers (spawn context) over pipes, like
+  gymnasium's ``AsyncVectorEnv``; each worker builds its own envs.
+- ``ray``: :class:`RayEnvPool`, one Ray actor per worker, for more than one machine
+  (``pip install crest_train[ray]``; ``ray.init`` is called if Ray is not initialised yet).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import multiprocessing as mp
+import signal
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from crest_train.audit.rollout import (
+    EnvBackend,
+    Job,
+    LocalEnvs,
+    StartResult,
+    StepResult,
+    start_env,
+    step_env,
+)
+from crest_train.envs.base import SimEnv, SimState
+
+EXECUTORS = ("serial", "process", "ray")
+"""Known executor names (``make_env_pool``)."""
+
+_POLL_S = 1.0
+"""How often a waiting call checks that its worker is still alive, seconds."""
+
+
+class WorkerDied(RuntimeError):
+    """A pool worker exited or became unreachable (the pool is closed)."""
+
+
+class WorkerError(RuntimeError):
+    """A pool worker raised outside a job (building envs, a bad command); carries its traceback."""
+
+
+def _layout(n_envs: int, n_workers: int) -> list[list[int]]:
+    """Global env ids held by each worker: env ``i`` on worker ``i % n_workers``."""
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    if n_workers < 1:
+        raise ValueError(f"n_workers must be >= 1, got {n_workers}")
+    n_workers = min(n_workers, n_envs)
+    return [list(range(w, n_envs, n_workers)) for w in range(n_workers)]
+
+
+def _writeable(job: Job) -> Job:
+    """The job with writeable state arrays; a job whose arrays are writeable is returned as is.
+
+    Ray hands out read-only, zero-copy arrays, which ``mujoco.mj_setState`` refuses.
+    """
+    st = job.start
+    if not isinstance(st, SimState) or (st.mujoco.flags.writeable and st.flat.flags.writeable):
+        return job  # (a malformed state fails in start_env, as that job's error row)
+    start = dataclasses.replace(
+        st,
+        mujoco=st.mujoco.copy(),
+        flat=st.flat.copy(),
+        extras={k: np.array(v) for k, v in st.extras.items()},
+    )
+    return dataclasses.replace(job, start=start)
+
+
+class WorkerEnvs:
+    """The envs of one worker (a process or a Ray actor) and the two calls run on them.
+
+    Args:
+        make_env: builds one env (picklable).
+        n: how many envs.
+    """
+
+    def __init__(self, make_env: Callable[[], SimEnv], n: int):
+        if "torch" in sys.modules:  # a make_env that imports torch: keep it to one thread
+            sys.modules["torch"].set_num_threads(1)
+        self.envs = [make_env() for _ in range(n)]
+
+    def ready(self) -> int:
+        """Number of envs (a Ray actor's readiness probe)."""
+        return len(self.envs)
+
+    def start(self, items: Sequence[tuple[int, Job]]) -> list[StartResult]:
+        """Start each ``(local env index, job)``."""
+        return [start_env(self.envs[i], _writeable(job)) for i, job in items]
+
+    def __repr__(self) -> str:
+        return f"WorkerEnvs({len(self.envs)} envs)"
+
+    def step(self, items: Sequence[tuple[int, np.ndarray, int]]) -> list[StepResult]:
+        """Step each ``(local env index, action, t)``."""
+        return [step_env(self.envs[i], action, t) for i, action, t in items]
+
+    def close(self) -> None:
+        """Close every env."""
+        for env in self.envs:
+            env.close()
+        self.envs = []
+
+
+class _PoolBase:
+    """Scatter/gather over workers; subclasses implement ``_call`` (all workers in parallel)."""
+
+    def __init__(self, n_envs: int, n_workers: int):
+        self.layout = _layout(n_envs, n_workers)
+        self.n_envs = n_envs
+        self.n_workers = len(self.layout)
+        self._where = {g: (w, j) for w, ids in enumerate(self.layout) for j, g in enumerate(ids)}
+        self.closed = False
+
+    def __len__(self) -> int:
+        return self.n_envs
+
+    def _call(self, method: str, per_worker: dict[int, list]) -> dict[int, list]:
+        raise NotImplementedError
+
+    def _scatter(self, method: str, items: Sequence[tuple[int, tuple]]) -> list:
+        """Run ``method`` on ``(global env id, args)`` items; results in item order."""
+        if self.closed:
+            raise RuntimeError(f"{type(self).__name__} is closed")
+        per_worker: dict[int, list] = {}
+        order = []
+        for g, args in items:
+            w, j = self._where[g]
+            order.append((w, len(per_worker.setdefault(w, []))))
+            per_worker[w].append((j, *args))
+        results = self._call(method, per_worker)
+        return [results[w][k] for w, k in order]
+
+    def start(self, jobs: Sequence[Job]) -> list[StartResult]:
+        """Start ``jobs[i]`` on env ``i`` (in parallel across workers)."""
+        if len(jobs) > self.n_envs:
+            raise ValueError(f"{len(jobs)} jobs for {self.n_envs} envs")
+        return self._scatter("start", [(i, (job,)) for i, job in enumerate(jobs)])
+
+    def step(
+        self, indices: Sequence[int], actions: Sequence[np.ndarray], t: int
+    ) -> list[StepResult]:
+        """Step env ``indices[j]`` with ``actions[j]`` (in parallel across workers)."""
+        items = [(i, (np.asarray(a), t)) for i, a in zip(indices, actions, strict=True)]
+        return self._scatter("step", items)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class SerialEnvPool(LocalEnvs):
+    """``n_envs`` envs built in this process (the ``serial`` executor; owns and closes them)."""
+
+    def __init__(self, make_env: Callable[[], SimEnv], n_envs: int):
+        _layout(n_envs, 1)
+        super().__init__([make_env() for _ in range(n_envs)])
+
+
+def _worker_main(conn, make_env: Callable[[], SimEnv], n: int) -> None:
+    """A pool process: build the envs, then serve ``(method, items)`` until ``close`` or EOF.
+
+    A parent that is gone (closed pipe: killed, or exited) ends the worker quietly.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    envs = None
+    try:
+        try:
+            envs = WorkerEnvs(make_env, n)
+        except Exception:
+            conn.send(("error", traceback.format_exc()))
+            return
+        conn.send(("ok", n))
+        while True:
+            method, items = conn.recv()
+            if method == "close":
+                envs.close()
+                envs = None
+                conn.send(("ok", None))
+                return
+            try:
+                reply = ("ok", getattr(envs, method)(items))
+            except Exception:
+                reply = ("error", traceback.format_exc())
+            conn.send(reply)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        return  # the parent is gone
+    finally:
+        if envs is not None:
+            with contextlib.suppress(Exception):
+                envs.close()
+        conn.close()
+
+
+class EnvPool(_PoolBase):
+    """``n_envs`` envs spread over ``n_workers`` processes (the ``process`` executor).
+
+    Each worker builds its envs with ``make_env`` (pickled to it) and runs ``start_env`` /
+    ``step_env`` on them; a step of B envs runs in parallel over the workers.
+
+    Args:
+        make_env: builds one env; must pickle (module-level function or ``functools.partial``).
+        n_envs: total envs (the batch size).
+        n_workers: worker processes (at most ``n_envs``).
+        context: ``multiprocessing`` start method (``spawn`` or ``forkserver``; ``fork`` is
+            unsafe once torch or MuJoCo threads exist).
+
+    Raises:
+        WorkerError: a worker could not build its envs (with its traceback).
+    """
+
+    def __init__(
+        self,
+        make_env: Callable[[], SimEnv],
+        n_envs: int,
+        n_workers: int,
+        context: str = "spawn",
+    ):
+        super().__init__(n_envs, n_workers)
+        ctx = mp.get_context(context)
+        self._conns = []
+        self._procs = []
+        try:
+            for w, ids in enumerate(self.layout):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(
+                    target=_worker_main,
+                    args=(child, make_env, len(ids)),
+                    name=f"crest-env-worker-{w}",
+                    daemon=True,
+                )
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
+            for w in range(self.n_workers):
+                self._recv(w)
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def pids(self) -> list[int | None]:
+        """Process ids of the workers."""
+        return [p.pid for p in self._procs]
+
+    def _died(self, w: int, during: str) -> WorkerDied:
+        proc = self._procs[w]
+        proc.join(timeout=1.0)
+        code = proc.exitcode
+        how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        self.close()
+        return WorkerDied(
+            f"env worker {w} (pid {proc.pid}, envs {self.layout[w]}) died during {during}: {how}"
+        )
+
+    def _send(self, w: int, msg: tuple) -> None:
+        try:
+            self._conns[w].send(msg)
+        except (BrokenPipeError, EOFError, OSError) as exc:
+            raise self._died(w, f"'{msg[0]}'") from exc
+
+    def _recv(self, w: int, during: str = "startup") -> Any:
+        status, payload = self._recv_raw(w, during)
+        if status != "ok":
+            raise WorkerError(self._failed(w, during, payload))
+        return payload
+
+    def _recv_raw(self, w: int, during: str) -> tuple[str, Any]:
+        conn, proc = self._conns[w], self._procs[w]
+        try:
+            while not conn.poll(_POLL_S):
+                if not proc.is_alive():
+                    raise EOFError
+            return conn.recv()
+        except (EOFError, OSError) as exc:
+            raise self._died(w, during) from exc
+
+    def _failed(self, w: int, during: str, tb: str) -> str:
+        return f"env worker {w} (pid {self._procs[w].pid}) failed in {during}:\n{tb}"
+
+    def _call(self, method: str, per_worker: dict[int, list]) -> dict[int, list]:
+        for w, items in per_worker.items():
+            self._send(w, (method, items))
+        # read every reply before raising, so the pipes stay in step
+        replies = {w: self._recv_raw(w, f"'{method}'") for w in per_worker}
+        for w, (status, payload) in replies.items():
+            if status != "ok":
+                raise WorkerError(self._failed(w, f"'{method}'", payload))
+        return {w: payload for w, (_, payload) in replies.items()}
+
+    def close(self) -> None:
+        """Ask every live worker to close its envs, then end the processes (idempotent)."""
+        if self.closed:
+            return
+        self.closed = True
+        for conn, proc in zip(self._conns, self._procs, strict=True):
+            if proc.is_alive():
+                with contextlib.suppress(BrokenPipeError, EOFError, OSError):
+                    conn.send(("close", None))
+        for conn, proc in zip(self._conns, self._procs, strict=True):
+            try:
+                if proc.is_alive() and conn.poll(10.0):
+                    conn.recv()
+            except (EOFError, OSError):
+                pass
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=5.0)
+            conn.close()
+
+    def __del__(self):
+        if not getattr(self, "closed", True):
+            self.close()
+
+
+class RayEnvPool(_PoolBase):
+    """``n_envs`` envs spread over ``n_workers`` Ray actors (the ``ray`` executor).
+
+    Same interface and rows as :class:`EnvPool`; the actors may sit on any node of the Ray
+    cluster (each imports ``crest_train``, so it must be installed there).
+
+    Args:
+        make_env: builds one env; must pickle.
+        n_envs: total envs (the batch size).
+        n_workers: actors (at most ``n_envs``).
+        num_cpus: CPUs Ray reserves per actor (an actor steps its envs one after the other).
+        init_kwargs: ``ray.init`` arguments when Ray is not initialised yet (default: a local
+            instance, or the cluster named by ``RAY_ADDRESS``; dashboard off). A Ray started
+            here is shut down by ``close``.
+
+    Raises:
+        WorkerDied: an actor could not build its envs (Ray reports the actor dead, with the
+            constructor's exception) or died later.
+    """
+
+    def __init__(
+        self,
+        make_env: Callable[[], SimEnv],
+        n_envs: int,
+        n_workers: int,
+        num_cpus: float = 1.0,
+        init_kwargs: dict | None = None,
+    ):
+        import ray
+
+        super().__init__(n_envs, n_workers)
+        self._ray = ray
+        self._owns_ray = not ray.is_initialized()
+        if self._owns_ray:
+            ray.init(**{"include_dashboard": False, **(init_kwargs or {})})
+        actor = ray.remote(num_cpus=num_cpus)(WorkerEnvs)
+        self._actors = [actor.remote(make_env, len(ids)) for ids in self.layout]
+        try:
+            self._get({w: a.ready.remote() for w, a in enumerate(self._actors)}, "startup")
+        except BaseException:
+            self.close()
+            raise
+
+    def _get(self, refs: dict[int, Any], during: str) -> dict[int, Any]:
+        ray = self._ray
+        out = {}
+        for w, ref in refs.items():
+            try:
+                out[w] = ray.get(ref)
+            except ray.exceptions.RayActorError as exc:
+                self.close()
+                raise WorkerDied(
+                    f"ray env actor {w} (envs {self.layout[w]}) died during {during}: {exc}"
+                ) from exc
+            except ray.exceptions.RayTaskError as exc:
+                raise WorkerError(f"ray env actor {w} failed in {during}:\n{exc}") from exc
+        return out
+
+    def _call(self, method: str, per_worker: dict[int, list]) -> dict[int, list]:
+        refs = {
+            w: getattr(self._actors[w], method).remote(items) for w, items in per_worker.items()
+        }
+        return self._get(refs, f"'{method}'")
+
+    def close(self) -> None:
+        """Close the actors' envs, kill the actors, and shut down a Ray started here."""
+        if self.closed:
+            return
+        self.closed = True
+        ray = self._ray
+        for a in self._actors:
+            with contextlib.suppress(Exception):  # a dead actor has nothing to close
+                ray.get(a.close.remote(), timeout=30)
+            ray.kill(a)
+        self._actors = []
+        if self._owns_ray:
+            ray.shutdown()
+
+
+def make_env_pool(
+    executor: str,
+    make_env: Callable[[], SimEnv],
+    n_envs: int,
+    n_workers: int = 1,
+    **kwargs: Any,
+) -> EnvBackend:
+    """The env pool of an executor: ``serial``, ``process`` or ``ray``.
+
+    Args:
+        executor: one of :data:`EXECUTORS`.
+        make_env: builds one env (picklable for ``process`` and ``ray``).
+        n_envs: total envs (the batch size the policy sees).
+        n_workers: worker processes / actors (ignored by ``serial``).
+        **kwargs: passed to the pool (``context`` for ``process``; ``num_cpus``,
+            ``init_kwargs`` for ``ray``).
+
+    Raises:
+        ValueError: unknown executor (the known ones are listed).
+    """
+    if executor == "serial":
+        return SerialEnvPool(make_env, n_envs, **kwargs)
+    if executor == "process":
+        return EnvPool(make_env, n_envs, n_workers, **kwargs)
+    if executor == "ray":
+        return RayEnvPool(make_env, n_envs, n_workers, **kwargs)
+    raise ValueError(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
