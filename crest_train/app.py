@@ -150,11 +150,12 @@ def read_checked_demos(path: Path, task: str, action_dim: int) -> list:
     return demos
 
 
-def verified_set(env, demos, phases, zero_steps, progress: bool = True):
-    """Candidates by prefix replay, their verdicts, and the verified ones (in candidate order)."""
-    from crest_train.audit.candidates import build_candidates, verify
+def verified_set(env, demos, phases, zero_steps, progress: bool = True, construction="replay"):
+    """Candidates (by ``construction``), their verdicts, and the verified ones (in order)."""
+    from crest_train.audit.candidates import verify
+    from crest_train.audit.injection import build_candidates_by
 
-    cands = build_candidates(env, demos, phases, progress)
+    cands = build_candidates_by(env, demos, phases, construction, progress)
     verdicts = verify(env, cands, demos, zero_steps, progress)
     kept = [c for c, v in zip(cands, verdicts, strict=True) if v.verified]
     return cands, verdicts, kept
@@ -290,6 +291,7 @@ class Runner:
             tasks=list(self.tasks),
             per_task=per_task,
             subset_hash=matched,
+            construction=a.construction,
             audit={"auc_upper": a.auc_upper, "clean_tol": a.clean_tol},
         )
         entries = [e for tr in self.tasks.values() for e in tr.entries]
@@ -302,7 +304,9 @@ class Runner:
         tr.train_demos, tr.audit_demos = prepare_demos(self.cfg, tr.task, tr.make_env, tr.dir, pb)
         tr.envs = [tr.make_env() for _ in range(a.n_envs)]
         env0 = tr.envs[0]
-        cands, verdicts, kept = verified_set(env0, tr.audit_demos, a.phases, a.zero_steps, pb)
+        cands, verdicts, kept = verified_set(
+            env0, tr.audit_demos, a.phases, a.zero_steps, pb, a.construction
+        )
         _, _, tr.resets = verified_set(env0, tr.train_demos, a.phases, a.zero_steps, pb)
         if not kept:
             raise RuntimeError(f"{tr.task}: no audit candidate passed the validity filter")

@@ -133,6 +133,12 @@ class AuditConfig:
 
     phases: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75])
     family: str = "robot_joint"
+    construction: str = "replay"
+    """How mid-task states are built: ``replay`` (prefix replay from the demo's first state, the
+    paper's), ``injection`` (the recorded flat state k, ``reset_to_flat``),
+    ``robomimic_injection`` (robomimic's ``reset_to`` verbatim) or ``repaired_injection``
+    (injection plus the controller/gripper/placement state rebuilt from the recorded states
+    and actions). See experiments/injection_validity.md."""
     sigmas: list[float] = field(default_factory=lambda: [0.01, 0.03, 0.1])
     n_seeds: int = 2
     buffer_steps: int = 40
@@ -171,6 +177,9 @@ class AuditConfig:
         from crest_train.audit.perturbations import known_perturbations
 
         _check_name("audit.family", self.family, known_perturbations())
+        from crest_train.audit.injection import CONSTRUCTIONS
+
+        _check_name("audit.construction", self.construction, sorted(CONSTRUCTIONS))
         _check(bool(self.phases), "audit.phases", "must not be empty")
         _check(
             all(0 <= p < 1 for p in self.phases),

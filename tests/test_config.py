@@ -50,6 +50,8 @@ def test_experiment_presets_differ():
         ("algo.label_budget=-1", "algo.label_budget: must be >= 0"),
         ("audit.horizon_mode=long", "audit.horizon_mode: must be remaining or full"),
         ("task.name=foo", "known: .*suite_default"),
+        ("audit.construction=teleport", "unknown audit.construction 'teleport'; known: inj"),
+        ("audit.executor=cluster", "unknown audit.executor 'cluster'; known: process, ray"),
         ("demos.path=/nonexistent/demos.hdf5", "demos.path: no file at '/nonexistent/"),
         ("policy.checkpoint=/nonexistent/%task%", "policy.checkpoint: no checkpoint at"),
     ],

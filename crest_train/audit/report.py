@@ -179,7 +179,10 @@ def core_table(metrics: dict, info: dict) -> list[str]:
     for sig, d in m.get("official_start_perturbed", {}).items():
         lines.append(f"| Official start, start sigma = {sig} | base policy | {_pct(d)} |")
     if cand:
-        lines.append(f"| Validity | expert suffix | {valid}/{cand} ({100 * valid / cand:.1f}%) |")
+        how = info.get("construction", "replay")
+        lines.append(
+            f"| Validity | expert suffix ({how}) | {valid}/{cand} ({100 * valid / cand:.1f}%) |"
+        )
         zt = info.get("zero_terminal", 0)
         lines.append(f"| Sanity | zero-action terminal | {zt}/{cand} ({100 * zt / cand:.1f}%) |")
     for sig, d in m["r_sigma"].items():
