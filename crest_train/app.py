@@ -407,13 +407,25 @@ class Runner:
                 demo_data=bc_arrays(tr.train_demos, (STATE_KEY, ENV_STATE_KEY)),
                 seed=self.cfg.seed + 1000 * i,
                 progress=self.progress,
+                round=i,
+                previous=self._previous_data(tr, i),
             )
             result = make_algo(self.cfg.algo.name, self.cfg.algo).train(ctx)
             policy = result.policy
             policy.save(ckpt)
+            if result.data:
+                np.savez(ckpt.with_suffix(".data.npz"), **result.data)
             budget_path.write_text(json.dumps({"budget": result.budget, "info": result.info}))
         budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
         return policy, budget
+
+    def _previous_data(self, tr: TaskRun, i: int) -> dict | None:
+        """The data collected by stages 1..i-1 of this run (``<stage>.data.npz``), or None."""
+        from crest_train.datasets.generate import concat_bc
+
+        files = [tr.dir / "checkpoints" / f"{j}_{self.cfg.algo.name}.data.npz" for j in range(1, i)]
+        parts = [dict(np.load(f)) for f in files if f.exists()]
+        return concat_bc(*parts) if parts else None
 
     def reset_states(self, tr: TaskRun):
         """A task's reset source: verified train states, or the train demos' initial states."""
@@ -451,7 +463,14 @@ class Runner:
         if p.type == "expert":
             return make_policy("expert", envs=tr.envs)
         if p.type in ("remote", "openvla_oft_remote"):
-            return make_policy(p.type, url=p.url, instruction=p.instruction, n_envs=len(tr.envs))
+            oft = {"binarize_gripper": p.binarize_gripper, "send_obs": p.send_obs}
+            return make_policy(
+                p.type,
+                url=p.url,
+                instruction=p.instruction,
+                n_envs=len(tr.envs),
+                **(oft if p.type == "openvla_oft_remote" else {}),
+            )
         return make_policy(p.type)
 
     def policy_reached(self, tr: TaskRun, policy) -> None:

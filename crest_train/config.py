@@ -96,6 +96,12 @@ class PolicyConfig:
     checkpoint: str | None = None
     url: str | None = None
     instruction: str = ""
+    binarize_gripper: bool = True
+    """openvla_oft_remote: snap the answered gripper to its sign (OpenVLA-OFT's LIBERO eval)."""
+    send_obs: bool = False
+    """openvla_oft_remote: also send the ``observation.*`` arrays the OpenVLA-OFT body lacks
+    (e.g. ``observation.environment_state``) for our server in ``--convention libero``; a real
+    OpenVLA-OFT server ignores them."""
 
     def __post_init__(self) -> None:
         from pathlib import Path
@@ -243,6 +249,10 @@ class AlgoConfig:
     label_budget: int = 0
     """Expert labels a stage may collect (0: ``n_episodes`` decides); equal budgets make
     algos comparable."""
+    beta: float = 1.0
+    """DAgger: probability that the expert's action is executed in round 1."""
+    beta_decay: float = 0.5
+    """DAgger: beta of round i is ``beta * beta_decay ** (i - 1)``."""
 
     def __post_init__(self) -> None:
         from crest_train.algos import known_algos
@@ -271,6 +281,12 @@ class AlgoConfig:
         )
         _check(
             self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}"
+        )
+        _check(0 <= self.beta <= 1, "algo.beta", f"is a probability, got {self.beta}")
+        _check(
+            0 <= self.beta_decay <= 1,
+            "algo.beta_decay",
+            f"must be in [0, 1], got {self.beta_decay}",
         )
 
 

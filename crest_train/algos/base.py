@@ -27,6 +27,9 @@ class StageContext:
         demo_data: the BC dataset of the train demos (obs keys, ``action``, indices).
         seed: root seed of the stage's random draws.
         progress: show progress bars.
+        round: the stage's index in the run (1 = first stage after the base policy).
+        previous: data collected by the run's earlier stages (BC dataset format), aggregated
+            by stages with ``aggregate_rounds`` (DAgger); None when there are none.
     """
 
     policy: object
@@ -36,21 +39,31 @@ class StageContext:
     demo_data: dict[str, np.ndarray]
     seed: int
     progress: bool = True
+    round: int = 1
+    previous: dict[str, np.ndarray] | None = None
 
 
 @dataclass
 class StageResult:
-    """The stage's new policy and its budget (``env_steps``, ``expert_labels``, ``grad_steps``)."""
+    """What a stage produced.
+
+    The new policy, its budget (``env_steps``, ``expert_labels``, ``grad_steps``) and the data
+    it collected (BC dataset format, saved next to its checkpoint).
+    """
 
     policy: object
     budget: dict[str, int] = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    data: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class Stage:
     """Base of every training intervention."""
 
     name = "stage"
+    aggregate_rounds = False
+    """Train on the demos + every earlier stage's data + this stage's (DAgger's aggregate),
+    instead of demos + this stage's only."""
 
     def __init__(self, cfg):
         self.cfg = cfg
@@ -65,7 +78,12 @@ class Stage:
         from crest_train.policies.bc import train_bc
 
         new, budget = self.collect(ctx)
-        data = concat_bc(ctx.demo_data, new) if new["action"].size else ctx.demo_data
+        parts = [ctx.demo_data]
+        if self.aggregate_rounds and ctx.previous:
+            parts.append(ctx.previous)
+        if new and new["action"].size:
+            parts.append(new)
+        data = concat_bc(*parts) if len(parts) > 1 else ctx.demo_data
         losses = train_bc(
             ctx.policy,
             data,
@@ -76,5 +94,7 @@ class Stage:
             progress=ctx.progress,
         )
         budget = {**budget, "grad_steps": self.cfg.finetune_steps}
-        info = {"new_samples": int(new["action"].shape[0]), "final_loss": float(losses[-1])}
-        return StageResult(ctx.policy, budget, info)
+        n_new = int(new["action"].shape[0]) if new else 0
+        info = {"new_samples": n_new, "train_samples": int(data["action"].shape[0])}
+        info["final_loss"] = float(losses[-1])
+        return StageResult(ctx.policy, budget, info, new)

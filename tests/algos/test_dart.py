@@ -31,7 +31,9 @@ def ctx():
 
 
 def test_unknown_algo_lists_known():
-    with pytest.raises(ValueError, match="unknown algo 'foo'; known: bc, dart"):
+    with pytest.raises(
+        ValueError, match="unknown algo 'foo'; known: bc, dagger, dart, filtered_bc"
+    ):
         make_algo("foo", AlgoConfig())
 
 

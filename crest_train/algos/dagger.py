@@ -1,0 +1,42 @@
+"""DAgger from CREST resets (Ross et al. 2011), one round per stage.
+
+In round i (stage i) the executed action is the expert's with probability
+beta_i = ``beta`` * ``beta_decay`` ** (i - 1), else the learner's; the expert labels every
+visited state. Each round's data are aggregated with the demos and with every earlier round of
+the run, and the policy is retrained (fine-tuned) on the aggregate, then audited.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crest_train.algos import register_algo
+from crest_train.algos.resets import ResetStage
+
+
+def beta_schedule(beta: float, decay: float):
+    """The mixing schedule as a callable: round i (1-based) -> beta * decay ** (i - 1)."""
+    return lambda i: float(beta * decay ** (i - 1))
+
+
+@register_algo("dagger")
+class DAgger(ResetStage):
+    """DAgger stage. cfg fields as DART's plus ``beta`` and ``beta_decay``."""
+
+    aggregate_rounds = True
+
+    def __init__(self, cfg, schedule=None):
+        super().__init__(cfg)
+        self.schedule = schedule or beta_schedule(cfg.beta, cfg.beta_decay)
+
+    def start_episode(self, ctx) -> None:
+        """Fresh learner state (action queue) for the episode; the round's beta."""
+        ctx.policy.reset(1)
+        self._beta = self.schedule(max(1, ctx.round))
+
+    def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
+        """Label = expert; executed = expert with probability beta, else the learner."""
+        label = np.asarray(ctx.expert.action(env), dtype=np.float64)
+        learner = ctx.policy.act({k: np.asarray(v, np.float32)[None] for k, v in obs.items()})[0]
+        use_expert = rng.random() < self._beta
+        return (label if use_expert else np.asarray(learner, np.float64)), label

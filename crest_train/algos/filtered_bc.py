@@ -1,0 +1,38 @@
+"""Filtered BC: the task predicate as the recovery reward (success-filtered self-imitation).
+
+The policy itself rolls out from perturbed CREST resets; episodes whose predicate fires
+(reward 1, sparse) are added to the training data with the policy's own actions as labels,
+failures (reward 0) are dropped; then the policy is fine-tuned on demos + kept episodes. No
+expert is queried, so it works for any LeRobot policy and any demo file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crest_train.algos import register_algo
+from crest_train.algos.resets import ResetStage
+
+
+@register_algo("filtered_bc")
+class FilteredBC(ResetStage):
+    """Filtered-BC stage. cfg fields as DART's (``action_noise`` explores around the policy)."""
+
+    expert_labels = False
+
+    def start_episode(self, ctx) -> None:
+        """Fresh policy state (action queue) for the episode."""
+        ctx.policy.reset(1)
+
+    def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
+        """The policy's action (+ exploration noise on the arm dims), recorded as executed."""
+        a = ctx.policy.act({k: np.asarray(v, np.float32)[None] for k, v in obs.items()})[0]
+        executed = np.asarray(a, np.float64).copy()
+        if self.cfg.action_noise:
+            executed[:-1] += rng.normal(0.0, self.cfg.action_noise, size=executed.size - 1)
+        executed = np.clip(executed, -1.0, 1.0)
+        return executed, executed
+
+    def keep(self, success: bool) -> bool:
+        """Only episodes whose predicate fired (reward 1)."""
+        return success

@@ -1,0 +1,106 @@
+"""The shared episode loop of the stages that act from CREST resets (DART, DAgger, filtered BC).
+
+Each episode starts at a verified train-split state (cycled in order), perturbed by
+``cfg.reset_family`` at a sigma drawn from ``cfg.reset_sigmas``, and runs for the state's
+remaining steps plus ``cfg.buffer_steps`` or until the predicate fires. At every step a
+subclass chooses the executed action and the recorded label; at the end it decides whether the
+episode is kept. All draws come from ``stable_seed(ctx.seed, ...)`` generators.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from crest_train.algos.base import Stage, StageContext
+from crest_train.audit.perturbations import make_perturbation
+from crest_train.audit.seeds import stable_seed
+
+
+class ResetStage(Stage):
+    """A stage whose data are episodes from perturbed CREST resets.
+
+    Subclasses override :meth:`step_action` (executed action, label) and may override
+    :meth:`keep` (whether a finished episode enters the data).
+    """
+
+    def step_action(self, ctx: StageContext, env, obs: dict, rng) -> tuple[np.ndarray, np.ndarray]:
+        """(executed action (7,), label (7,)) at the env's current state."""
+        raise NotImplementedError
+
+    def keep(self, success: bool) -> bool:
+        """Whether a finished episode is added to the data (all, by default)."""
+        return True
+
+    def collect(self, ctx: StageContext) -> tuple[dict[str, np.ndarray], dict]:
+        """Episodes from perturbed resets until ``n_episodes`` or the label budget is spent."""
+        cfg = self.cfg
+        env = ctx.make_env()
+        perturb = make_perturbation(cfg.reset_family)
+        rng = np.random.default_rng(stable_seed(ctx.seed, self.name))
+        parts: dict[str, list[np.ndarray]] = {}
+        steps = episodes = successes = kept = labels = 0
+        for ep in tqdm(
+            range(cfg.n_episodes), desc=f"{self.name} episodes", disable=not ctx.progress
+        ):
+            if cfg.label_budget and labels >= cfg.label_budget:
+                break
+            episodes += 1
+            cand = ctx.resets[ep % len(ctx.resets)]
+            sigma = float(rng.choice(cfg.reset_sigmas))
+            env.restore(cand.state)
+            if sigma > 0:
+                perturb(env, sigma, np.random.default_rng(stable_seed(ctx.seed, ep, "reset")))
+            ctx.expert.reset()
+            self.start_episode(ctx)
+            rows, success = self._episode(ctx, env, cand.remaining + cfg.buffer_steps, rng)
+            steps += len(rows["action"])
+            successes += int(success)
+            if self.keep(success):
+                kept += 1
+                labels += len(rows["action"])
+                self._append(parts, rows, ep)
+        env.close()
+        if not parts:
+            return {}, {"env_steps": steps, "expert_labels": 0, "episodes": episodes}
+        data = {k: np.concatenate(v) for k, v in parts.items()}
+        if cfg.label_budget:
+            data = {k: v[: cfg.label_budget] for k, v in data.items()}
+        budget = {
+            "env_steps": steps,
+            "expert_labels": int(data["action"].shape[0]) if self.expert_labels else 0,
+            "episodes": episodes,
+            "successes": successes,
+            "kept_episodes": kept,
+        }
+        return data, budget
+
+    expert_labels = True
+    """Whether the recorded labels are the expert's (False: the policy's own actions)."""
+
+    def start_episode(self, ctx: StageContext) -> None:
+        """Hook at each episode start (after the expert's reset)."""
+
+    def _episode(self, ctx, env, horizon: int, rng) -> tuple[dict, bool]:
+        obs = env.observation()
+        rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+        rows["action"] = []
+        success = False
+        for _ in range(horizon):
+            executed, label = self.step_action(ctx, env, obs, rng)
+            for k, v in obs.items():
+                rows[k].append(v)
+            rows["action"].append(label)
+            obs = env.step(np.clip(executed, -1.0, 1.0))
+            if env.success():
+                success = True
+                break
+        return rows, success
+
+    @staticmethod
+    def _append(parts: dict, rows: dict, ep: int) -> None:
+        n = len(rows["action"])
+        for k, v in rows.items():
+            parts.setdefault(k, []).append(np.stack(v).astype(np.float32))
+        parts.setdefault("episode_index", []).append(np.full(n, ep, dtype=np.int64))
+        parts.setdefault("frame_index", []).append(np.arange(n, dtype=np.int64))
