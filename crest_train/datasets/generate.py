@@ -11,6 +11,12 @@ from crest_train.datasets.robomimic_hdf5 import Demo
 from crest_train.envs.base import SimEnv
 
 
+def _obs_array(key: str, values: list) -> np.ndarray:
+    """Stacked observations: images (``observation.images.*``) stay uint8, the rest float32."""
+    arr = np.stack(values)
+    return arr if key.startswith("observation.images.") else arr.astype(np.float32)
+
+
 def record_expert_demo(
     env: SimEnv,
     expert,
@@ -53,7 +59,7 @@ def record_expert_demo(
         name=name,
         states=np.stack(states),
         actions=np.stack(actions),
-        obs={k: np.stack(v).astype(np.float32) for k, v in obs_seq.items()},
+        obs={k: _obs_array(k, v) for k, v in obs_seq.items()},
         model_file=init.model_xml,
         rewards=rewards,
         dones=dones,
