@@ -307,10 +307,11 @@ class Runner:
         cands, verdicts, kept = verified_set(
             env0, tr.audit_demos, a.phases, a.zero_steps, pb, a.construction
         )
-        _, _, tr.resets = verified_set(env0, tr.train_demos, a.phases, a.zero_steps, pb)
+        if self.cfg.stages:  # the train split's verified states are the stages' reset source
+            _, _, tr.resets = verified_set(env0, tr.train_demos, a.phases, a.zero_steps, pb)
         if not kept:
             raise RuntimeError(f"{tr.task}: no audit candidate passed the validity filter")
-        if not tr.resets:
+        if self.cfg.stages and not tr.resets:
             raise RuntimeError(f"{tr.task}: no train candidate passed the validity filter")
         tr.plan = AuditPlan(
             kept,
