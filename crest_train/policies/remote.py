@@ -15,6 +15,11 @@ Two conventions share the HTTP, retry and chunk-queue code (``RemotePolicy``):
   goes through ``process_action``: gripper mapped from [0, 1] to [-1, 1] and binarised
   (``normalize_gripper_action(binarize=True)``), then its sign flipped
   (``invert_gripper_action``: the RLDS loader stores 0 = close, robosuite wants +1 = close).
+  With ``send_obs=True`` the body also carries the env's other ``observation.*`` arrays as they
+  are (``observation.environment_state``, ...; not ``observation.state`` nor the images, which
+  ``state`` / ``full_image`` / ``wrist_image`` already carry) plus ``session`` / ``reset``: a
+  real OpenVLA-OFT server ignores them; our server in ``--convention libero`` feeds them to the
+  served policy, so state policies can be served behind the OFT body.
 * ``"raw"`` (``RemotePolicy``, for ``crest_train.policies.serve``). The body holds every
   ``observation.*`` array of one env as sent, plus ``instruction``, ``session`` and ``reset``;
   the answer's actions are executed unchanged.
@@ -22,7 +27,7 @@ Two conventions share the HTTP, retry and chunk-queue code (``RemotePolicy``):
 Each env has its own queue; a chunk is executed open-loop and the server is asked again only
 when that env's queue is empty (OpenVLA-OFT's ``action_queue``). ``reset(n)`` / ``reset_envs(ids)``
 clear queues; in the raw convention the next request of a reset env carries ``reset: true`` so
-the server clears that session's state.
+the server clears that session's state (also in the LIBERO convention with ``send_obs``).
 
 State-only deployments: this project's envs render no cameras. Observation dicts may carry
 ``observation.images.agentview`` / ``observation.images.wrist`` (B, H, W, 3) uint8; when they do
@@ -41,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from crest_train.config import InputError
 from crest_train.policies.base import ObservationBatch
 
 STATE_KEY = "observation.state"
@@ -49,10 +55,17 @@ WRIST_KEY = "observation.images.wrist"
 OFT_IMAGE_SIZE = 224
 """Side of the square images OpenVLA-OFT's processor expects (pixels)."""
 CONVENTIONS = ("libero", "raw")
+OBS_PREFIX = "observation."
+LIBERO_CARRIED = (STATE_KEY, AGENTVIEW_KEY, WRIST_KEY)
+"""``observation.*`` keys the OFT body already carries (as ``state``, ``full_image``,
+``wrist_image``): not repeated by ``send_obs``."""
 
 
-class RemotePolicyError(RuntimeError):
-    """A policy server could not be reached or did not give usable actions (one-line message)."""
+class RemotePolicyError(InputError):
+    """A policy server could not be reached or did not give usable actions (one-line message).
+
+    An ``InputError``: the CLI prints it as one line and exits with status 2.
+    """
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,8 +118,53 @@ def libero_state(state: np.ndarray) -> np.ndarray:
     )
 
 
+def axisangle2quat(vec: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) xyzw of axis-angle vectors (..., 3), radians.
+
+    robosuite's ``transform_utils.axisangle2quat``, vectorised: ``w = cos(angle / 2)``, so an
+    angle in (pi, 2 pi] (what ``quat2axisangle`` gives for ``w < 0``) comes back with ``w < 0``:
+    ``axisangle2quat(quat2axisangle(q)) == q`` for unit ``q`` up to rounding (``w = -1``
+    excepted: it gives the zero vector, hence ``(0, 0, 0, 1)``). A zero vector gives
+    ``(0, 0, 0, 1)``.
+
+    Returns:
+        float64 (..., 4).
+    """
+    vec = np.asarray(vec, dtype=np.float64)
+    angle = np.linalg.norm(vec, axis=-1)
+    safe = np.where(angle > 0.0, angle, 1.0)
+    xyz = vec * (np.sin(angle / 2.0) / safe)[..., None]
+    return np.concatenate([xyz, np.cos(angle / 2.0)[..., None]], axis=-1)
+
+
+def state_from_libero(state: np.ndarray) -> np.ndarray:
+    """``observation.state`` rows from OFT's 8-D LIBERO proprio (``libero_state``'s inverse).
+
+    Args:
+        state: float (..., 8): position (3), axis-angle (3, radians), gripper qpos (2).
+
+    Returns:
+        float32 (..., 9): position, quaternion xyzw, gripper qpos. Position and gripper come
+        back exactly; the quaternion comes back unit: the rounding defect of a float32
+        quaternion fed to ``libero_state`` is lost, which costs ~1 ulp for ``w >= -0.5`` (the
+        envs' EEF quaternions have ``|w| ~ 0.01``) but grows like ``1 / sqrt(1 - w**2)``
+        towards ``w = -1`` (axis-angle angle -> 2 pi; ~5e-4 at ``w < -0.999``).
+    """
+    state = np.asarray(state, dtype=np.float64)
+    if state.shape[-1] != 8:
+        raise ValueError(
+            f"a LIBERO state has 8 values (pos, axis-angle, 2 gripper), got {state.shape}"
+        )
+    out = np.concatenate([state[..., :3], axisangle2quat(state[..., 3:6]), state[..., 6:8]], -1)
+    return out.astype(np.float32)
+
+
 def libero_gripper_to_env(actions: np.ndarray, binarize: bool = True) -> np.ndarray:
     """OpenVLA-OFT's ``process_action``: gripper [0, 1] -> [-1, 1] (binarised), then inverted.
+
+    Computed in float64 (then cast), so ``libero_gripper_to_env(env_gripper_to_libero(a),
+    binarize=False) == a`` exactly for float32 ``a`` with a gripper of 0 or ``|g| >= 2**-29``
+    (below that, off by < 2**-53).
 
     Args:
         actions: float (..., A), gripper command last; OFT's 0 = close, 1 = open.
@@ -115,11 +173,27 @@ def libero_gripper_to_env(actions: np.ndarray, binarize: bool = True) -> np.ndar
     Returns:
         float32 (..., A) copy with robosuite's gripper convention (-1 open, +1 close).
     """
-    out = np.array(actions, dtype=np.float32, copy=True)
+    out = np.array(actions, dtype=np.float64, copy=True)
     g = 2.0 * out[..., -1] - 1.0
     if binarize:
         g = np.sign(g)
     out[..., -1] = -g
+    return out.astype(np.float32)
+
+
+def env_gripper_to_libero(actions: np.ndarray) -> np.ndarray:
+    """``libero_gripper_to_env``'s inverse (unbinarised): robosuite g in [-1, 1] -> (1 - g) / 2.
+
+    What an OpenVLA-OFT server answers: gripper in [0, 1] with 0 = close (robosuite +1).
+
+    Args:
+        actions: float (..., A), robosuite gripper command last (-1 open, +1 close).
+
+    Returns:
+        float64 (..., A) copy (float64 keeps the round trip exact for float32 inputs).
+    """
+    out = np.array(actions, dtype=np.float64, copy=True)
+    out[..., -1] = (1.0 - out[..., -1]) / 2.0
     return out
 
 
@@ -211,7 +285,7 @@ class ActClient:
             if reply.status_code >= 400:
                 raise RemotePolicyError(
                     f"server at {self.url} refused {route}: HTTP {reply.status_code}: "
-                    f"{_one_line(reply.text)}"
+                    f"{_error_text(reply)}"
                 )
             return reply
         raise RemotePolicyError(
@@ -219,19 +293,30 @@ class ActClient:
         )
 
 
-def _one_line(text: str, limit: int = 200) -> str:
+def _one_line(text: str, limit: int = 300) -> str:
     text = " ".join(text.split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def as_chunk(answer: Any, action_dim: int) -> np.ndarray:
-    """A server answer (list of K arrays (A,), or (K, A), or one (A,)) as float32 (K, A).
+def _error_text(reply: Any) -> str:
+    """The ``error`` field of a JSON error answer (our server's), else the body, one line."""
+    try:
+        body = reply.json()
+    except ValueError:
+        body = None
+    if isinstance(body, dict) and isinstance(body.get("error"), str):
+        return _one_line(body["error"])
+    return _one_line(reply.text)
+
+
+def as_chunk(answer: Any, action_dim: int, dtype: Any = np.float32) -> np.ndarray:
+    """A server answer (list of K arrays (A,), or (K, A), or one (A,)) as ``dtype`` (K, A).
 
     Raises:
         RemotePolicyError: not numeric, empty, not finite or not ``action_dim`` wide.
     """
     try:
-        chunk = np.asarray(answer, dtype=np.float32)
+        chunk = np.asarray(answer, dtype=dtype)
     except (TypeError, ValueError):
         raise RemotePolicyError(
             f"server answer is not an action chunk: {_one_line(repr(answer))}"
@@ -267,8 +352,11 @@ class RemotePolicy:
         max_workers: Requests in flight at once when several envs need chunks (1: sequential).
         action_dim: Width of the actions the server must return.
         binarize_gripper: LIBERO convention: snap the gripper to +-1 (as OFT's eval does).
-        sessions: Send ``session`` / ``reset`` fields (default: on for ``raw``, off for
-            ``libero`` so the body is exactly OFT's).
+        send_obs: LIBERO convention: also send the ``observation.*`` arrays the OFT body does
+            not carry, as they are (privileged state for our server in ``--convention libero``;
+            a real OFT server ignores them). The raw convention always sends every array.
+        sessions: Send ``session`` / ``reset`` fields (default: on for ``raw`` and for
+            ``send_obs``, off otherwise so the body is exactly OFT's).
     """
 
     def __init__(
@@ -285,6 +373,7 @@ class RemotePolicy:
         max_workers: int = 1,
         action_dim: int = 7,
         binarize_gripper: bool = True,
+        send_obs: bool = False,
         sessions: bool | None = None,
     ):
         if convention not in CONVENTIONS:
@@ -297,7 +386,8 @@ class RemotePolicy:
         self.instruction = instruction
         self.action_dim = action_dim
         self.binarize_gripper = binarize_gripper
-        self.sessions = convention == "raw" if sessions is None else sessions
+        self.send_obs = send_obs
+        self.sessions = (convention == "raw" or send_obs) if sessions is None else sessions
         self.max_workers = max(1, int(max_workers))
         self.requests = 0
         """Requests answered so far (for tests and throughput accounting)."""
@@ -386,6 +476,10 @@ class RemotePolicy:
                 "state": libero_state(obs[STATE_KEY][i]),
                 "instruction": self.instruction,
             }
+            if self.send_obs:
+                for k, v in obs.items():
+                    if k.startswith(OBS_PREFIX) and k not in LIBERO_CARRIED:
+                        body[k] = np.ascontiguousarray(v[i])
         else:
             body = {k: np.ascontiguousarray(v[i]) for k, v in obs.items()}
             body["instruction"] = self.instruction
@@ -417,10 +511,10 @@ class RemotePolicy:
         return np.zeros((OFT_IMAGE_SIZE, OFT_IMAGE_SIZE, 3), np.uint8)
 
     def _decode(self, answer: Any) -> np.ndarray:
-        chunk = as_chunk(answer, self.action_dim)
         if self.convention == "libero":
-            chunk = libero_gripper_to_env(chunk, binarize=self.binarize_gripper)
-        return chunk
+            chunk = as_chunk(answer, self.action_dim, dtype=np.float64)
+            return libero_gripper_to_env(chunk, binarize=self.binarize_gripper)
+        return as_chunk(answer, self.action_dim)
 
 
 class OpenVLAOFTRemotePolicy(RemotePolicy):

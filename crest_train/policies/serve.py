@@ -1,20 +1,37 @@
 """Serve any crest_train policy on the OpenVLA-OFT ``/act`` protocol (FastAPI + uvicorn).
 
 ``python -m crest_train.policies.serve --policy <checkpoint dir | registry name>
-[--host 127.0.0.1] [--port 8777] [--token T] [--max-body-bytes N]``
+[--convention raw|libero] [--host 127.0.0.1] [--port 8777] [--token T] [--max-body-bytes N]``
 
 Routes:
 
-* ``POST /act``: a json_numpy body (OpenVLA-OFT's encoding) holding one env's observation as
-  ``observation.*`` arrays (``observation.state`` (D_s,), ``observation.environment_state``
-  (D_e,), ...; what ``RemotePolicy(convention="raw")`` sends), plus optional ``instruction``
-  (str, ignored by state-only policies), ``session`` (str or int) and ``reset`` (bool).
-  The answer is the policy's next action chunk, float32 (K, A) with K = the policy's
-  ``n_action_steps`` (1 for unchunked policies), json_numpy-encoded. As in OpenVLA-OFT's
-  ``deploy.py``, a body ``{"encoded": "<json_numpy string>"}`` is accepted and then answered
-  double-encoded (a JSON string holding the json_numpy text), and an exception raised by the
-  policy is answered with the JSON string ``"error"`` (HTTP 200; the traceback is logged).
-* ``GET /health``: ``{"status": "ok", "policy_id": ..., "chunk": K, "sessions": n}``.
+* ``POST /act``: a json_numpy body (OpenVLA-OFT's encoding) holding one env's observation,
+  plus optional ``instruction`` (str, ignored by state-only policies), ``session`` (str or
+  int) and ``reset`` (bool). The observation, by ``--convention``:
+
+  * ``raw`` (default): ``observation.*`` arrays (``observation.state`` (D_s,),
+    ``observation.environment_state`` (D_e,), ...; what ``RemotePolicy(convention="raw")``
+    sends). The answer is the policy's next action chunk, float32 (K, A) with K = the
+    policy's ``n_action_steps`` (1 for unchunked policies), json_numpy-encoded.
+  * ``libero``: OpenVLA-OFT's LIBERO body (what ``OpenVLAOFTRemotePolicy`` sends): ``state``
+    (8,) = EEF position, axis-angle, 2 gripper qpos, mapped back to ``observation.state``
+    (position, quaternion xyzw, gripper qpos; ``remote.state_from_libero``); ``full_image`` /
+    ``wrist_image`` (HWC uint8, rotated 180 degrees) turned back into
+    ``observation.images.agentview`` / ``observation.images.wrist`` when the policy reads
+    them; any ``observation.*`` arrays in the body taken as they are (privileged state a real
+    OFT server would ignore; they win over the ones rebuilt from ``state`` / images). The
+    answer is in OFT's action convention: the chunk with its gripper g (robosuite, -1 open,
+    +1 close) mapped to (1 - g) / 2 in [0, 1] (0 = close), float64 (K, A): the exact inverse
+    of the client's ``process_action`` when it does not binarise.
+
+  A body lacking an input feature of the served policy (a LeRobot policy's
+  ``input_features``) is answered 400 with a one-line error naming the feature. As in
+  OpenVLA-OFT's ``deploy.py``, a body ``{"encoded": "<json_numpy string>"}`` is accepted and
+  then answered double-encoded (a JSON string holding the json_numpy text), and an exception
+  raised by the policy is answered with the JSON string ``"error"`` (HTTP 200; the traceback
+  is logged).
+* ``GET /health``: ``{"status": "ok", "policy_id": ..., "chunk": K, "sessions": n,
+  "convention": ...}``.
 
 Sessions: every distinct ``session`` gets its own policy state (action queue, observation
 history), so one server drives many client envs; ``reset: true`` (or a new session) starts a
@@ -24,9 +41,10 @@ like OpenVLA-OFT's server. The chunk of a request is what in-process ``act`` wou
 this and the next K - 1 steps; for policies with ``n_obs_steps > 1`` the server's history holds
 only the observations of query steps (the client sends none in between).
 
-Errors: malformed bodies -> 400, body beyond ``--max-body-bytes`` -> 413, missing or wrong
-``Authorization: Bearer <token>`` (when a token is set) -> 401; each a one-line JSON
-``{"error": ...}``. Binding to anything but a loopback address requires a token.
+Errors: malformed bodies and bodies lacking a feature the policy reads -> 400, body beyond
+``--max-body-bytes`` -> 413, missing or wrong ``Authorization: Bearer <token>`` (when a token
+is set) -> 401; each a one-line JSON ``{"error": ...}``. Binding to anything but a loopback
+address requires a token.
 """
 
 from __future__ import annotations
@@ -48,6 +66,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from crest_train.policies.remote import (
+    AGENTVIEW_KEY,
+    CONVENTIONS,
+    STATE_KEY,
+    WRIST_KEY,
+    env_gripper_to_libero,
+    rotate_180,
+    state_from_libero,
+)
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8777
@@ -71,6 +99,10 @@ class ServeError(ValueError):
 
 class BadRequest(ValueError):
     """A request body that does not follow the protocol (answered 400)."""
+
+
+class MissingFeature(BadRequest):
+    """A well-formed body lacking an input feature of the served policy (answered 400)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -119,6 +151,15 @@ def session_factory(policy: Any) -> Callable[[], Any]:
     return lambda: copy.deepcopy(policy)
 
 
+def input_features(policy: Any) -> tuple[str, ...] | None:
+    """The observation keys ``policy`` reads (a LeRobot policy's ``config.input_features``).
+
+    ``None`` when the policy does not declare them (control and test policies).
+    """
+    features = getattr(getattr(policy, "config", None), "input_features", None)
+    return None if features is None else tuple(features)
+
+
 class PolicyService:
     """Sessions and inference behind ``/act``: one policy state per client env.
 
@@ -127,13 +168,21 @@ class PolicyService:
     Args:
         policy: A Policy (``act``/``reset``), or a zero-argument factory of fresh ones.
         max_sessions: Sessions kept; the least recently used beyond it are dropped.
+        convention: ``"raw"`` (``observation.*`` bodies, raw actions) or ``"libero"``
+            (OpenVLA-OFT bodies and action convention); see the module docstring.
     """
 
-    def __init__(self, policy: Any, max_sessions: int = DEFAULT_MAX_SESSIONS):
+    def __init__(
+        self, policy: Any, max_sessions: int = DEFAULT_MAX_SESSIONS, convention: str = "raw"
+    ):
+        if convention not in CONVENTIONS:
+            raise ServeError(f"convention: {convention!r} not in {CONVENTIONS}")
         self._factory = session_factory(policy)
         template = policy if hasattr(policy, "act") else self._factory()
         self.policy_id = str(template.policy_id)
         self.chunk = int(getattr(template, "n_action_steps", 1) or 1)
+        self.features = input_features(template)
+        self.convention = convention
         self.max_sessions = max_sessions
         self._sessions: OrderedDict[str, Any] = OrderedDict()
         self._anonymous = self._factory()
@@ -144,18 +193,50 @@ class PolicyService:
         """Sessions currently held."""
         return len(self._sessions)
 
-    def act(self, body: dict[str, Any]) -> np.ndarray:
-        """The next action chunk, float32 (K, A), for one env's request body.
+    def parse(self, body: Any) -> tuple[dict[str, np.ndarray], str | None, bool]:
+        """``(obs, session, reset)`` of a decoded body in this service's convention.
 
         Raises:
             BadRequest: the body does not follow the protocol.
+            MissingFeature: the observation lacks an input feature of the policy.
+        """
+        if self.convention == "libero":
+            obs, session, reset = parse_libero_body(body, self.features)
+        else:
+            obs, session, reset = parse_body(body)
+        for key in self.features or ():
+            if key not in obs:
+                hint = (
+                    "an OpenVLA-OFT body carries only state, full_image and wrist_image; "
+                    "send it too (client send_obs=true, policy.send_obs=true)"
+                    if self.convention == "libero"
+                    else "send every observation.* array the policy reads"
+                )
+                raise MissingFeature(
+                    f"served policy {self.policy_id} needs {key}, absent from the body ({hint})"
+                )
+        return obs, session, reset
+
+    def act(self, body: dict[str, Any]) -> np.ndarray:
+        """The next action chunk (K, A) for one env's request body (see ``infer``).
+
+        Raises:
+            BadRequest: the body does not follow the protocol (or lacks a feature).
             Exception: whatever the policy raises (answered ``"error"``).
         """
-        obs, session, reset = parse_body(body)
+        return self.infer(*self.parse(body))
+
+    def infer(self, obs: dict[str, np.ndarray], session: str | None, reset: bool) -> np.ndarray:
+        """The next action chunk of ``session`` for a parsed observation.
+
+        Returns:
+            float32 (K, A) (raw), or float64 (K, A) in OFT's gripper convention (libero).
+        """
         with self._lock:
             policy = self._session(session, reset)
             actions = [np.asarray(policy.act(obs), dtype=np.float32)[0] for _ in range(self.chunk)]
-        return np.stack(actions)
+        chunk = np.stack(actions)
+        return env_gripper_to_libero(chunk) if self.convention == "libero" else chunk
 
     def _session(self, session: str | None, reset: bool) -> Any:
         if session is None:
@@ -186,6 +267,14 @@ def parse_body(body: Any) -> tuple[dict[str, np.ndarray], str | None, bool]:
     """
     if not isinstance(body, dict):
         raise BadRequest(f"body must be a JSON object, got {type(body).__name__}")
+    obs = _observation_arrays(body)
+    if not obs:
+        raise BadRequest(f"body has no {OBS_PREFIX}* arrays (keys: {sorted(body)[:8]})")
+    return (obs, *_session_fields(body))
+
+
+def _observation_arrays(body: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Each ``observation.*`` value of ``body`` as a (1, ...) array (uint8 kept, else float32)."""
     obs = {}
     for key, value in body.items():
         if not key.startswith(OBS_PREFIX):
@@ -199,8 +288,11 @@ def parse_body(body: Any) -> tuple[dict[str, np.ndarray], str | None, bool]:
                 raise BadRequest(f"{key} must be numeric, got dtype {arr.dtype}")
             arr = arr.astype(np.float32)
         obs[key] = arr[None]
-    if not obs:
-        raise BadRequest(f"body has no {OBS_PREFIX}* arrays (keys: {sorted(body)[:8]})")
+    return obs
+
+
+def _session_fields(body: dict[str, Any]) -> tuple[str | None, bool]:
+    """``(session, reset)`` of a body, its ``instruction`` type checked."""
     if not isinstance(body.get("instruction", ""), str):
         raise BadRequest("instruction must be a string")
     session = body.get("session")
@@ -209,7 +301,48 @@ def parse_body(body: Any) -> tuple[dict[str, np.ndarray], str | None, bool]:
     reset = body.get("reset", False)
     if not isinstance(reset, bool):
         raise BadRequest("reset must be true or false")
-    return obs, None if session is None else str(session), reset
+    return None if session is None else str(session), reset
+
+
+LIBERO_IMAGES = (("full_image", AGENTVIEW_KEY), ("wrist_image", WRIST_KEY))
+
+
+def parse_libero_body(
+    body: Any, features: tuple[str, ...] | None = None
+) -> tuple[dict[str, np.ndarray], str | None, bool]:
+    """``(obs, session, reset)`` of a decoded OpenVLA-OFT LIBERO body.
+
+    ``state`` (8,) becomes ``observation.state`` (1, 9) float32; ``full_image`` /
+    ``wrist_image`` are rotated back by 180 degrees into ``observation.images.agentview`` /
+    ``observation.images.wrist`` (1, H, W, 3) uint8 when ``features`` names them (or is
+    ``None``); ``observation.*`` arrays in the body are kept as they are and win.
+
+    Raises:
+        BadRequest: not an object, ``state`` missing or not 8 finite numbers, an image that is
+            not HWC uint8 RGB, or a malformed ``observation.*`` / session field.
+    """
+    if not isinstance(body, dict):
+        raise BadRequest(f"body must be a JSON object, got {type(body).__name__}")
+    if "state" not in body:
+        raise BadRequest(f"an OpenVLA-OFT body needs 'state' (keys: {sorted(body)[:8]})")
+    try:
+        state = np.asarray(body["state"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BadRequest("state must be 8 numbers") from None
+    if state.shape != (8,) or not np.all(np.isfinite(state)):
+        raise BadRequest(f"state must be 8 finite numbers, got shape {state.shape}")
+    obs = {STATE_KEY: state_from_libero(state)[None]}
+    for name, key in LIBERO_IMAGES:
+        if name not in body or (features is not None and key not in features):
+            continue
+        image = body[name]
+        if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3):
+            raise BadRequest(f"{name} must be an (H, W, 3) uint8 array")
+        if image.shape[-1] != 3:
+            raise BadRequest(f"{name} must be (H, W, 3), got {image.shape}")
+        obs[key] = rotate_180(image)[None]
+    obs.update(_observation_arrays(body))
+    return (obs, *_session_fields(body))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,6 +386,7 @@ def make_app(
             "policy_id": service.policy_id,
             "chunk": service.chunk,
             "sessions": service.n_sessions,
+            "convention": service.convention,
         }
 
     async def act(request: Request):
@@ -274,11 +408,13 @@ def make_app(
                 if len(body) != 1 or not isinstance(body["encoded"], str):
                     raise BadRequest("an 'encoded' body must hold only the encoded string")
                 body = json_numpy.loads(body["encoded"])
-            parse_body(body)
+            parsed = service.parse(body)
+        except MissingFeature as exc:
+            return fail(400, str(exc))
         except Exception as exc:  # any decoding failure is the client's: 400, one line
             return fail(400, f"malformed body: {type(exc).__name__}: {exc}")
         try:
-            chunk = await run_in_threadpool(service.act, body)
+            chunk = await run_in_threadpool(service.infer, *parsed)
         except Exception:  # as OpenVLA-OFT's deploy.py: log, answer "error"
             log.error("policy raised on /act:\n%s", traceback.format_exc())
             return JSONResponse("error")
@@ -385,6 +521,7 @@ def start_server(
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
     max_sessions: int = DEFAULT_MAX_SESSIONS,
     log_level: str = "warning",
+    convention: str = "raw",
 ) -> ServerHandle:
     """Serve ``policy`` from a background thread (tests, notebooks).
 
@@ -396,17 +533,21 @@ def start_server(
         max_body_bytes: Largest accepted ``/act`` body, bytes.
         max_sessions: Sessions kept before the least recently used are dropped.
         log_level: uvicorn's log level.
+        convention: ``"raw"`` or ``"libero"`` (OpenVLA-OFT bodies and actions).
 
     Returns:
         A handle with ``url``, ``port``, ``service`` and ``stop()``.
 
     Raises:
-        ServeError: non-loopback ``host`` without ``token``, or the server did not start.
+        ServeError: non-loopback ``host`` without ``token``, an unknown convention, or the
+            server did not start.
     """
     check_bind(host, token)
+    if convention not in CONVENTIONS:
+        raise ServeError(f"convention: {convention!r} not in {CONVENTIONS}")
     if isinstance(policy, str | Path):
         policy = resolve_policy(str(policy))
-    service = PolicyService(policy, max_sessions=max_sessions)
+    service = PolicyService(policy, max_sessions=max_sessions, convention=convention)
     app = make_app(service, token, max_body_bytes)
     return start_app(app, host, port, service=service, log_level=log_level)
 
@@ -445,6 +586,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--policy", required=True, help="checkpoint directory or registry name (e.g. zero)"
     )
+    parser.add_argument(
+        "--convention",
+        choices=CONVENTIONS,
+        default="raw",
+        help="body and action convention: raw (observation.* arrays, raw actions) or libero "
+        "(OpenVLA-OFT's state / full_image / wrist_image body, OFT gripper) (default %(default)s)",
+    )
     parser.add_argument("--host", default=DEFAULT_HOST, help="bind address (default %(default)s)")
     parser.add_argument(
         "--port", type=int, default=DEFAULT_PORT, help="TCP port (default %(default)s)"
@@ -481,9 +629,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ServeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    service = PolicyService(policy, max_sessions=args.max_sessions)
+    service = PolicyService(policy, max_sessions=args.max_sessions, convention=args.convention)
     app = make_app(service, args.token, args.max_body_bytes)
-    print(f"serving {service.policy_id} on {_url(args.host, sock.getsockname()[1])}", flush=True)
+    url = _url(args.host, sock.getsockname()[1])
+    print(f"serving {service.policy_id} ({args.convention} convention) on {url}", flush=True)
     _uvicorn_server(app, args.log_level).run(sockets=[sock])
     return 0
 

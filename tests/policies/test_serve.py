@@ -228,6 +228,7 @@ def test_cli_help_refusal_and_serving():
     cmd = [sys.executable, "-m", "crest_train.policies.serve"]
     out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "--max-body-bytes" in out.stdout and "--token" in out.stdout
+    assert "--convention {libero,raw}" in out.stdout
     env = {"PATH": "", "HF_HUB_OFFLINE": "1"}
     out = subprocess.run(
         [*cmd, "--policy", "zero", "--host", "0.0.0.0"], capture_output=True, text=True, env=env
