@@ -26,13 +26,16 @@ class CrestGymEnv(gymnasium.Env):
     """A registered task as a gymnasium env.
 
     Observations are a ``Dict`` of ``observation.state`` and ``observation.environment_state``
-    (float32). Reward is 1.0 on the step where the task predicate holds, else 0.0; the episode
-    terminates on success and is truncated after ``horizon`` steps.
+    (float32), plus ``observation.images.<camera>`` (uint8 (H, W, 3) in [0, 255]) when the env
+    is built with ``cameras``, e.g. ``gymnasium.make("crest_train/Lift-v0",
+    cameras=("agentview", "wrist"), camera_size=(84, 84))``. Reward is 1.0 on the step where the
+    task predicate holds, else 0.0; the episode terminates on success and is truncated after
+    ``horizon`` steps.
 
     Args:
         task: registered task name.
         horizon: steps before truncation; defaults to the task's.
-        **env_kwargs: passed to ``make_env``.
+        **env_kwargs: passed to ``make_env`` (``cameras``, ``camera_size``, robosuite kwargs).
     """
 
     metadata = {"render_modes": []}
@@ -53,12 +56,13 @@ class CrestGymEnv(gymnasium.Env):
         if dims is None:
             obs = self.sim_env.observation()
             dims = (obs[STATE_KEY].shape[0], obs[ENV_STATE_KEY].shape[0])
-        return spaces.Dict(
-            {
-                STATE_KEY: spaces.Box(-np.inf, np.inf, shape=(dims[0],), dtype=np.float32),
-                ENV_STATE_KEY: spaces.Box(-np.inf, np.inf, shape=(dims[1],), dtype=np.float32),
-            }
-        )
+        boxes = {
+            STATE_KEY: spaces.Box(-np.inf, np.inf, shape=(dims[0],), dtype=np.float32),
+            ENV_STATE_KEY: spaces.Box(-np.inf, np.inf, shape=(dims[1],), dtype=np.float32),
+        }
+        for key, shape in getattr(self.sim_env, "image_shapes", {}).items():
+            boxes[key] = spaces.Box(0, 255, shape=shape, dtype=np.uint8)
+        return spaces.Dict(boxes)
 
     def reset(
         self, *, seed: int | None = None, options: dict | None = None

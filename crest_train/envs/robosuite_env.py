@@ -16,17 +16,26 @@ the last substep's integration). Here ``step`` runs robosuite's own substep loop
 ``_pre_action``, ``mj_step``) without the per-substep observable bookkeeping, then
 ``observation()`` runs ``mj_forward`` and reads robosuite's observables with ``force_update``:
 the obs always describes the current state, and ``step(a)`` returns exactly ``observation()``.
+
+Images (``cameras=("agentview", "wrist")``): ``observation()`` then also renders each camera
+offscreen, as ``observation.images.<camera>`` (RGB, top row first, uint8 (H, W, 3); ``wrist`` is
+robosuite's ``robot0_eye_in_hand``, other names are robosuite camera names). robosuite still runs
+with its renderer off: the GL context is made lazily per ``MjSim`` (``envs.cameras``) and only
+reads the state after ``mj_forward``, so the physics, snapshots and state keys are bitwise those
+of the state-only env, and a restored snapshot renders the same image. The GL backend
+(``MUJOCO_GL``) is chosen when this module is imported (``cameras.configure_gl_backend``).
 """
 
 from __future__ import annotations
 
 import copy
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 import numpy as np
 
+from crest_train.envs import cameras as _cameras
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation, SimState
 from crest_train.envs.tasks import TASK_SPECS, TaskSpec, spec_for_env_name
 from crest_train.envs.threads import limit_blas_threads
@@ -81,6 +90,8 @@ _INT_ATTRS = {"ptr", "_size"}
 _ENV_COUNTERS = ("timestep", "cur_time", "done")
 _RESET_CACHE_SIZE = 32
 
+_cameras.configure_gl_backend()  # before anything imports robosuite (its GL choice is final)
+
 
 def default_controller_config() -> dict:
     """The robosuite default OSC_POSE config (LIBERO's): 7-D delta in [-1, 1], 0.05 m / 0.5 rad."""
@@ -118,13 +129,30 @@ class RobosuiteEnv:
     Args:
         task: registered task name (``lift``).
         horizon: episode length in control steps; defaults to the task's.
+        cameras: cameras rendered into every observation as ``observation.images.<camera>``
+            (``agentview``, ``wrist`` = ``robot0_eye_in_hand``, or any robosuite camera name);
+            empty (the default): state only, no GL needed.
+        camera_size: image (height, width) in pixels, or an int for square images.
         **env_kwargs: extra ``robosuite.make`` keyword arguments (override the defaults; the
-            renderer flags and ``ignore_done`` are always forced off / on).
+            renderer flags and ``ignore_done`` are always forced off / on; ``cameras`` are not
+            recorded in ``env_args``).
+
+    Raises:
+        RuntimeError: cameras were asked for and no offscreen GL context can be made (the
+            message names ``MUJOCO_GL``).
+        ValueError: unknown task or camera, or a bad ``camera_size``.
     """
 
     action_dim = 7
 
-    def __init__(self, task: str = "lift", horizon: int | None = None, **env_kwargs):
+    def __init__(
+        self,
+        task: str = "lift",
+        horizon: int | None = None,
+        cameras: Sequence[str] = (),
+        camera_size: int | tuple[int, int] = (128, 128),
+        **env_kwargs,
+    ):
         if task not in TASK_SPECS:
             raise ValueError(f"unknown task {task!r}; known: {', '.join(sorted(TASK_SPECS))}")
         limit_blas_threads(1)
@@ -132,12 +160,17 @@ class RobosuiteEnv:
         self.task = task
         self.horizon = int(horizon if horizon is not None else self.spec.horizon)
         self.object_joints = self.spec.object_joints
+        self.cameras: tuple[str, ...] = self._check_cameras(cameras)
+        self.camera_size: tuple[int, int] = _cameras.image_size(camera_size)
+        if self.cameras:
+            _cameras.require_offscreen_gl()
         self._kwargs = self._make_kwargs(env_kwargs)
         self._xml: str = ""
         self._xml_source: str | None = None
         self._reset_cache: OrderedDict[int, SimState] = OrderedDict()
         self.env = self._make_robosuite_env()
         self._disable_unused_observables()
+        self._check_camera_names()
 
     # ------------------------------------------------------------------ construction
     def _make_kwargs(self, env_kwargs: dict) -> dict:
@@ -166,6 +199,25 @@ class RobosuiteEnv:
         env.set_xml_processor(self._record_xml)
         self._xml = env.model.get_xml()  # what the first compile used (no processor was set)
         return env
+
+    @staticmethod
+    def _check_cameras(cameras: Sequence[str]) -> tuple[str, ...]:
+        if isinstance(cameras, str):
+            cameras = (cameras,)
+        cameras = tuple(cameras)
+        if len(set(cameras)) != len(cameras):
+            raise ValueError(f"cameras must be distinct, got {cameras}")
+        return cameras
+
+    def _check_camera_names(self) -> None:
+        known = tuple(self.sim.model.camera_names)
+        missing = [c for c in self.cameras if _cameras.robosuite_camera(c) not in known]
+        if missing:
+            self.close()
+            raise ValueError(
+                f"unknown camera(s) {missing} for {self.spec.env_name}; known: wrist, "
+                + ", ".join(known)
+            )
 
     def _record_xml(self, xml: str) -> str:
         self._xml = xml
@@ -270,13 +322,36 @@ class RobosuiteEnv:
         return bool(self.env._check_success())
 
     def observation(self) -> Observation:
-        """``mj_forward``, then robosuite's observables with ``force_update``, as float32."""
+        """``mj_forward``, robosuite's observables with ``force_update`` (float32), then images.
+
+        With ``cameras``, also ``observation.images.<camera>``: RGB uint8 (H, W, 3), top row
+        first, rendered from the current state.
+        """
         self.sim.forward()
         raw = self.env._get_observations(force_update=True)
-        return {
+        obs = {
             STATE_KEY: _concat(raw, self.spec.state_keys),
             ENV_STATE_KEY: _concat(raw, self.spec.env_state_keys),
         }
+        if self.cameras:
+            height, width = self.camera_size
+            model = self.sim.model
+            for camera in self.cameras:
+                camera_id = model.camera_name2id(_cameras.robosuite_camera(camera))
+                obs[_cameras.image_key(camera)] = _cameras.render_rgb(
+                    self.sim, camera_id, height, width
+                )
+        return obs
+
+    @property
+    def image_keys(self) -> tuple[str, ...]:
+        """Observation keys of the camera images, in ``cameras`` order (empty: state only)."""
+        return tuple(_cameras.image_key(c) for c in self.cameras)
+
+    @property
+    def image_shapes(self) -> dict[str, tuple[int, int, int]]:
+        """Image key -> (height, width, 3) of the uint8 RGB images."""
+        return {key: (*self.camera_size, 3) for key in self.image_keys}
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self) -> SimState:
@@ -481,4 +556,5 @@ class RobosuiteEnv:
             self.env = None
 
     def __repr__(self) -> str:
-        return f"RobosuiteEnv(task={self.task!r}, horizon={self.horizon})"
+        extra = f", cameras={self.cameras}, camera_size={self.camera_size}" if self.cameras else ""
+        return f"RobosuiteEnv(task={self.task!r}, horizon={self.horizon}{extra})"
