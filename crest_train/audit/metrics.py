@@ -259,7 +259,9 @@ def per_task_stages(rows: Sequence[dict], stages: Sequence[str], upper: float) -
         for task in sorted({row_task(r) for r in rs if r["kind"] in ("crest", "official_start")}):
             mine = [r for r in rs if row_task(r) == task]
             crest = [r for r in mine if r["kind"] == "crest" and float(r["sigma"]) == 0.0]
-            official = [r for r in mine if r["kind"] == "official_start"]
+            official = [
+                r for r in mine if r["kind"] == "official_start" and float(r["sigma"]) == 0.0
+            ]
             ta = [v for sid, v in aucs.items() if sid.split("/", 1)[0] == task]
             out[task][s] = {
                 "official_start": _rate(official) if official else None,
