@@ -80,11 +80,13 @@ def test_expert_seeded_variation_runs(task_env):
 
 
 @pytest.mark.slow
+@pytest.mark.measure
 def test_expert_clean_50_seeds(task_env):
     assert _rates(task_env, range(50), 0.0)[0] >= 0.95
 
 
 @pytest.mark.slow
+@pytest.mark.measure
 def test_expert_noisy_50_seeds(task_env):
     assert _rates(task_env, range(200, 250), 0.2)[0] >= 0.9
 
