@@ -82,9 +82,10 @@ def _generate_into(cfg: Config, task: str, make_env, path: Path, progress: bool)
     n = d.n_train + d.n_audit
     varied = None
     if d.variation:
+        from crest_train.envs.experts.variation import make_varied_expert
 
         def varied(s: int):
-            return make_expert(task, rng=np.random.default_rng(s))
+            return make_varied_expert(task, s)
 
     if (
         d.cache and not d.variation and not cfg.task.horizon

@@ -59,8 +59,10 @@ class DemoConfig:
     n_audit: int = 10
     seed: int = 0
     variation: bool = False
-    """Seeded per-demo variations of the scripted expert (approach height, gains; the rng of
-    demo seed s is ``default_rng(s)``). Off by default: deterministic, near-unimodal demos."""
+    """Seeded per-demo variation of the scripted expert (``make_varied_expert(task, seed)``:
+    a random via waypoint, arm speed scaling per phase, an approach offset, the expert's own
+    gain/height draws; experiments/experts.md). Off by default: deterministic, near-unimodal
+    demos. Varied demos are generated per run (not cached)."""
     path: str | None = None
     """A robomimic HDF5 demo file to use instead of scripted demos: its first ``n_train``
     demos train, the next ``n_audit`` are audited (single task only)."""

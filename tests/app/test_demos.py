@@ -57,3 +57,12 @@ def test_a_user_demo_file_is_read_and_checked(runs, tmp_path):
     too_many = Config(task=TaskConfig("lift"), demos=DemoConfig(n_train=2, n_audit=1, path=path))
     with pytest.raises(ValueError, match=r"has 2 demos, config asks for .* = 3"):
         _prepare(too_many, tmp_path / "too_many")
+
+
+def test_varied_demos_differ_from_the_default_and_repeat_per_seed(runs, tmp_path):
+    _, cached, _, _ = runs
+    a = _prepare(_cfg(variation=True), tmp_path / "varied_a")
+    b = _prepare(_cfg(variation=True), tmp_path / "varied_b")
+    for x, y in zip(a[0] + a[1], b[0] + b[1], strict=True):
+        np.testing.assert_array_equal(x.actions, y.actions)  # seeded: same seed, same demo
+    assert not np.array_equal(a[0][0].actions[:20], cached[0][0].actions[:20])

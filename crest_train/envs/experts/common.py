@@ -138,24 +138,46 @@ Plan = tuple[str, np.ndarray, float]
 """(phase name, grip-site target position (3,), gripper command)."""
 
 
+OFFSET_TOL = 0.015
+"""Horizontal distance (metres) from an offset hover point at which it counts as reached."""
+OFFSET_RISE = 0.03
+"""Extra height (metres) of an offset hover point: the hand then slides over the object
+with this clearance instead of skimming its top at hover height."""
+
+
 class GraspPlanner:
     """Closed-loop top-down grasp of one object; ``carry`` decides once it is held.
 
     Args:
         params: geometry and tolerances.
+
+    Attributes:
+        approach_offset: optional horizontal offset (2,), metres, of the hover point: while
+            approaching, first go over ``object + offset`` (``OFFSET_RISE`` above the hover
+            height), then over the object (``None``: straight over the object). Spent once
+            reached or once past the approach; ``reset`` re-arms it.
     """
+
+    approach_offset: np.ndarray | None = None
 
     def __init__(self, params: GraspParams | None = None):
         self.params = params or GraspParams()
         self.reset()
 
     def reset(self) -> None:
-        """Forget the hysteresis and re-open memory."""
+        """Forget the hysteresis and re-open memory; re-arm the approach offset."""
         self._reopen = 0
         self._closing = False
+        self._offset_pending = True
 
     def plan(self, v: GripView, carry: Callable[[GripView], Plan]) -> Plan:
         """Phase from the state -> plan; ``carry(v)`` plans once the object is held closed."""
+        plan = self._plan(v, carry)
+        if plan[0] not in ("approach", "rise"):
+            self._offset_pending = False
+        return plan
+
+    def _plan(self, v: GripView, carry: Callable[[GripView], Plan]) -> Plan:
         p = self.params
         grasp_at = v.obj + np.array([0.0, 0.0, p.grasp_dz])
         if v.grasped:
@@ -181,6 +203,12 @@ class GraspPlanner:
         hover_z = v.obj[2] + p.hover
         if v.dxy > p.keep_tol and v.dz < 0.5 * p.hover:  # low and off to the side: rise first
             return "rise", np.array([*v.eef[:2], hover_z]), OPEN
+        if self.approach_offset is not None and self._offset_pending:
+            via = v.obj[:2] + self.approach_offset
+            if np.linalg.norm(via - v.eef[:2]) > OFFSET_TOL:
+                via_z = max(hover_z + OFFSET_RISE, v.eef[2] - 0.02)
+                return "approach", np.array([*via, via_z]), OPEN
+            self._offset_pending = False
         over = v.dxy < p.xy_tol or (v.dxy < p.keep_tol and v.dz < p.hover - 0.01)
         if not over:
             return "approach", np.array([*v.obj[:2], max(hover_z, v.eef[2] - 0.02)]), OPEN

@@ -16,8 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from crest_train.envs.experts.common import CLOSE, OPEN, servo
+from crest_train.envs.experts.common import CLOSE, OFFSET_TOL, OPEN, servo
 from crest_train.envs.robosuite_env import RobosuiteEnv
+
+UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass
@@ -128,7 +130,16 @@ class DoorExpert:
     Args:
         params: gains and geometry; defaults are deterministic.
         rng: optional generator for small seeded variations of the grasp radius and gain.
+
+    Attributes:
+        approach_offset: optional horizontal offset (2,), metres, of the pre-grasp point:
+            ``offset[0]`` across the approach, ``|offset[1]|`` further back from the door.
+            While lining up, the expert first goes to the offset pre-grasp point, then to the
+            true one (``None``: straight to it). Spent once reached or once past lining up;
+            ``reset`` re-arms it.
     """
+
+    approach_offset: np.ndarray | None = None
 
     def __init__(
         self, params: DoorExpertParams | None = None, rng: np.random.Generator | None = None
@@ -144,6 +155,7 @@ class DoorExpert:
         self._closing = False
         self._held = False
         self._reopen = 0
+        self._offset_pending = True
         self.phase = "approach"
 
     def action(self, env: RobosuiteEnv) -> np.ndarray:
@@ -154,6 +166,8 @@ class DoorExpert:
         """
         v = _view(env)
         self.phase, target, mat, grip = self._plan(v)
+        if self.phase not in ("line_up", "reopen"):  # past lining up: the offset is spent
+            self._offset_pending = False
         return servo(env, target, mat, grip, self.params.pos_gain, self.params.rot_gain)
 
     def _plan(self, v: _View) -> tuple[str, np.ndarray, np.ndarray, float]:
@@ -195,6 +209,14 @@ class DoorExpert:
         if self._reopen > 0:
             self._reopen -= 1
             return "reopen", pre, mat, OPEN
+        if self.approach_offset is not None and self._offset_pending:
+            side = np.cross(approach, UP)
+            side /= max(np.linalg.norm(side), 1e-9)
+            back = np.cross(side, UP)  # horizontal, away from the door (-approach if level)
+            via = pre + self.approach_offset[0] * side + abs(self.approach_offset[1]) * back
+            if np.linalg.norm(via - v.eef) > OFFSET_TOL:
+                return "line_up", via, mat, OPEN
+            self._offset_pending = False
         if np.linalg.norm(err) < p.grasp_tol and v.closedness < -0.9:
             self._closing = True
             return "close", grasp_at, mat, CLOSE

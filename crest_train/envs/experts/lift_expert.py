@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from crest_train.envs.experts.common import OFFSET_RISE, OFFSET_TOL
 from crest_train.envs.robosuite_env import RobosuiteEnv
 
 _DOWN = np.array([0.0, 0.0, -1.0])
@@ -110,7 +111,15 @@ class LiftExpert:
     Args:
         params: gains and geometry; defaults are deterministic.
         rng: optional generator for small seeded variations of hover height and position gain.
+
+    Attributes:
+        approach_offset: optional horizontal offset (2,), metres, of the hover point: while
+            approaching, the expert first goes over ``cube + offset`` (``OFFSET_RISE`` above the
+            hover height) and then over the cube (``None``: straight over the cube). Spent once
+            reached or once past the approach; ``reset`` re-arms it.
     """
+
+    approach_offset: np.ndarray | None = None
 
     def __init__(
         self, params: LiftExpertParams | None = None, rng: np.random.Generator | None = None
@@ -124,14 +133,13 @@ class LiftExpert:
                     "pos_gain": self.params.pos_gain * rng.uniform(0.8, 1.25),
                 }
             )
-        self._reopen = 0
-        self._closing = False
-        self.phase = "approach"
+        self.reset()
 
     def reset(self) -> None:
         """Forget the short-term memory (call at episode start or when taking over)."""
         self._reopen = 0
         self._closing = False
+        self._offset_pending = True
         self.phase = "approach"
 
     def action(self, env: RobosuiteEnv) -> np.ndarray:
@@ -177,6 +185,12 @@ class LiftExpert:
         hover_z = v.cube[2] + p.hover
         if v.dxy > p.keep_tol and v.dz < 0.5 * p.hover:  # low and off to the side: rise first
             return self._set("rise", np.array([*v.eef[:2], hover_z]), OPEN)
+        if self.approach_offset is not None and self._offset_pending:
+            via = v.cube[:2] + self.approach_offset
+            if np.linalg.norm(via - v.eef[:2]) > OFFSET_TOL:
+                via_z = max(hover_z + OFFSET_RISE, v.eef[2] - 0.02)
+                return self._set("approach", np.array([*via, via_z]), OPEN)
+            self._offset_pending = False
         over = v.dxy < p.xy_tol or (v.dxy < p.keep_tol and v.dz < p.hover - 0.01)
         if not over:
             return self._set(
@@ -188,4 +202,6 @@ class LiftExpert:
 
     def _set(self, phase: str, target: np.ndarray, grip: float) -> tuple[np.ndarray, float]:
         self.phase = phase
+        if phase not in ("approach", "rise"):  # past the approach: the offset is spent
+            self._offset_pending = False
         return target, grip

@@ -64,7 +64,8 @@ class PickPlaceCanExpert:
     Args:
         params: gains and geometry; defaults are deterministic.
         rng: optional generator for small seeded variations of hover height, position gain
-            and the place goal (+-1 cm).
+            and the place goal (up to 1 cm towards the robot in x and y: a goal further out
+            than the default is at the edge of the arm's reach).
     """
 
     def __init__(
@@ -77,9 +78,19 @@ class PickPlaceCanExpert:
             p = self.params
             p.pos_gain *= rng.uniform(0.8, 1.25)
             p.grasp.hover *= rng.uniform(0.8, 1.25)
-            p.goal_shift = tuple(np.add(p.goal_shift, rng.uniform(-0.01, 0.01, 2)))
+            shift = rng.uniform([-0.01, -0.01], [0.0, 0.0])
+            p.goal_shift = tuple(np.add(p.goal_shift, shift))
         self._grasp = GraspPlanner(self.params.grasp)
         self.reset()
+
+    @property
+    def approach_offset(self) -> np.ndarray | None:
+        """Horizontal offset (2,), metres, of the first hover point (``GraspPlanner``)."""
+        return self._grasp.approach_offset
+
+    @approach_offset.setter
+    def approach_offset(self, offset: np.ndarray | None) -> None:
+        self._grasp.approach_offset = offset
 
     def reset(self) -> None:
         """Forget the short-term memory (call at episode start or when taking over)."""

@@ -70,6 +70,15 @@ class StackExpert:
         self._grasp = GraspPlanner(self.params.grasp)
         self.reset()
 
+    @property
+    def approach_offset(self) -> np.ndarray | None:
+        """Horizontal offset (2,), metres, of the first hover point (``GraspPlanner``)."""
+        return self._grasp.approach_offset
+
+    @approach_offset.setter
+    def approach_offset(self, offset: np.ndarray | None) -> None:
+        self._grasp.approach_offset = offset
+
     def reset(self) -> None:
         """Forget the short-term memory (call at episode start or when taking over)."""
         self._grasp.reset()
