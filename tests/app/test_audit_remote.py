@@ -12,6 +12,7 @@ import sys
 import pytest
 
 SMALL = [
+    "audit=thin",  # protocol parity needs no extra oracles / controls (CI time)
     "demos.n_train=4",
     "demos.n_audit=2",
     "policy.bc_steps=100",
