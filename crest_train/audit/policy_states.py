@@ -12,16 +12,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import numpy as np
-
 from crest_train.audit.candidates import Candidate
-from crest_train.audit.rollout import Job, run_jobs
+from crest_train.audit.rollout import Job, run_jobs, stack_obs
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.policies.base import Policy
-
-
-def _stack(obs: Sequence[dict]) -> dict[str, np.ndarray]:
-    return {k: np.stack([o[k] for o in obs]).astype(np.float32) for k in obs[0]}
 
 
 def rollout_snapshots(
@@ -43,7 +37,7 @@ def rollout_snapshots(
             alive = [i for i in range(len(chunk)) if done[i] < 0]
             if not alive:
                 break
-            actions = policy.act(_stack(obs))
+            actions = policy.act(stack_obs(obs))
             for i in alive:
                 snaps[i].append(envs[i].snapshot())
                 obs[i] = envs[i].step(actions[i])

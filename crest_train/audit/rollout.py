@@ -98,7 +98,8 @@ def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
     return env.observation(), measures
 
 
-def _stack(obs: Sequence[Observation]) -> dict[str, np.ndarray]:
+def stack_obs(obs: Sequence[Observation]) -> dict[str, np.ndarray]:
+    """B observations -> one float32 batch dict {key: (B, ...)} for ``policy.act``."""
     return {k: np.stack([o[k] for o in obs]).astype(np.float32) for k in obs[0]}
 
 
@@ -246,7 +247,7 @@ def run_batch(
     for t in range(max(j.horizon for j in jobs)):
         if not any(alive):
             break
-        batch = _stack([o if o is not None else template for o in obs])
+        batch = stack_obs([o if o is not None else template for o in obs])
         actions = policy.act(batch)
         idx = []
         for i in range(n):

@@ -44,7 +44,7 @@ import h5py
 import numpy as np
 
 from crest_train.datasets.export_lerobot import as_image
-from crest_train.datasets.robomimic_hdf5 import Demo
+from crest_train.datasets.robomimic_hdf5 import Demo, write_snapshot
 from crest_train.policies.remote import quat2axisangle
 
 STATE_KEY = "observation.state"
@@ -212,15 +212,4 @@ def _write_libero_demo(g: h5py.Group, demo: Demo, arrays: dict, with_snapshot: b
     g.attrs["init_state"] = arrays["states"][0]
     g.attrs["source_demo"] = demo.name
     if with_snapshot and demo.init_snapshot is not None:
-        _write_snapshot(g, demo)
-
-
-def _write_snapshot(g: h5py.Group, demo: Demo) -> None:
-    """The ``init_snapshot`` group as ``robomimic_hdf5`` writes it (read back by ``read_demo``)."""
-    s = demo.init_snapshot
-    snap = g.create_group("init_snapshot")
-    snap.attrs["task"] = s.task
-    snap.create_dataset("mujoco", data=s.mujoco)
-    snap.create_dataset("flat", data=s.flat)
-    for key, val in s.extras.items():
-        snap.create_dataset(f"extras/{key}", data=np.asarray(val))
+        write_snapshot(g, demo.init_snapshot)

@@ -83,13 +83,17 @@ def _write_demo(g: h5py.Group, d: Demo) -> None:
     for key, val in d.attrs.items():
         g.attrs[key] = val
     if d.init_snapshot is not None:
-        s = d.init_snapshot
-        snap = g.create_group("init_snapshot")
-        snap.attrs["task"] = s.task
-        snap.create_dataset("mujoco", data=s.mujoco)
-        snap.create_dataset("flat", data=s.flat)
-        for key, val in s.extras.items():
-            snap.create_dataset(f"extras/{key}", data=np.asarray(val))
+        write_snapshot(g, d.init_snapshot)
+
+
+def write_snapshot(g: h5py.Group, s: SimState) -> None:
+    """Write ``s`` as the demo group's ``init_snapshot`` (read back by ``read_demo``)."""
+    snap = g.create_group("init_snapshot")
+    snap.attrs["task"] = s.task
+    snap.create_dataset("mujoco", data=s.mujoco)
+    snap.create_dataset("flat", data=s.flat)
+    for key, val in s.extras.items():
+        snap.create_dataset(f"extras/{key}", data=np.asarray(val))
 
 
 def read_env_args(path: str | Path) -> dict:
