@@ -49,10 +49,12 @@ def code_version() -> str:
 def config_hash(cfg: Config) -> str:
     """12 hex digits of the resolved config (JSON, sorted keys).
 
-    Fields that cannot change a row (progress bars, wandb logging, where rollouts step) are
-    left out.
+    Fields that cannot change a row (progress bars, wandb logging, where rollouts step, and
+    the list of arms: it decides which chains run, each chain's rows depend on ``algo``'s
+    shared fields and the arm's name, which rows carry as their stage) are left out, so
+    adding an arm to a finished comparison keeps the identity of the rows already written.
     """
-    fields = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "wandb")}
+    fields = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "wandb", "arms")}
     fields["audit"] = {
         k: v
         for k, v in fields["audit"].items()
@@ -202,6 +204,10 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
     }
     ckpt.with_suffix(".train.json").write_text(json.dumps(record))
     return policy
+
+
+def _fragility_weighted(algo) -> bool:
+    return bool(getattr(algo, "fragility_weighted", False))
 
 
 def _sum_budgets(budgets: list[dict]) -> dict:
@@ -375,12 +381,14 @@ class Runner:
             )
         self.info["stages"].append(stage)
 
-    def stage(self, i: int, policies: dict) -> tuple[str, dict]:
-        """Train stage i of every task with the configured algo (or reload its checkpoints)."""
-        name = f"{i}_{self.cfg.algo.name}"
+    def stage(self, i: int, policies: dict, arm: str, algo, parent: str) -> tuple[str, dict]:
+        """Train round i of ``arm`` for every task from ``parent``'s policies (or reload them)."""
+        name = f"{i}_{arm}"
+        self.info.setdefault("parents", {})[name] = parent
+        self.info.setdefault("arms", {})[name] = arm
         out, budgets = {}, {}
         for t, tr in self.tasks.items():
-            out[t], budgets[t] = self._stage_task(tr, i, name, policies[t])
+            out[t], budgets[t] = self._stage_task(tr, i, arm, algo, policies[t], parent)
         if all(b is not None for b in budgets.values()):
             self.info["budgets"][name] = {
                 "budget": _sum_budgets([b["budget"] for b in budgets.values()]),
@@ -388,7 +396,7 @@ class Runner:
             }
         return name, out
 
-    def _stage_task(self, tr: TaskRun, i: int, name: str, policy):
+    def _stage_task(self, tr: TaskRun, i: int, arm: str, algo, policy, parent: str):
         from crest_train.algos import make_algo
         from crest_train.algos.base import StageContext
         from crest_train.datasets.generate import bc_arrays
@@ -396,23 +404,25 @@ class Runner:
         from crest_train.envs.experts import make_expert
         from crest_train.policies import load_policy
 
-        ckpt = tr.dir / "checkpoints" / name
+        ckpt = tr.dir / "checkpoints" / f"{i}_{arm}"
         budget_path = ckpt.with_suffix(".budget.json")
         if ckpt.exists():
             policy = load_policy(str(ckpt))
         else:
             ctx = StageContext(
                 policy=policy,
-                resets=self.reset_states(tr),
+                resets=self.reset_states(tr, algo.resets),
                 make_env=tr.make_env,
                 expert=make_expert(tr.task),
                 demo_data=bc_arrays(tr.train_demos, (STATE_KEY, ENV_STATE_KEY)),
                 seed=self.cfg.seed + 1000 * i,
                 progress=self.progress,
                 round=i,
-                previous=self._previous_data(tr, i),
+                previous=self._previous_data(tr, i, arm),
             )
-            result = make_algo(self.cfg.algo.name, self.cfg.algo).train(ctx)
+            if _fragility_weighted(algo):
+                ctx.fragility = self._fragility(tr, parent)
+            result = make_algo(algo.name, algo).train(ctx)
             policy = result.policy
             policy.save(ckpt)
             if result.data:
@@ -421,19 +431,27 @@ class Runner:
         budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
         return policy, budget
 
-    def _previous_data(self, tr: TaskRun, i: int) -> dict | None:
-        """The data collected by stages 1..i-1 of this run (``<stage>.data.npz``), or None."""
+    def _previous_data(self, tr: TaskRun, i: int, arm: str) -> dict | None:
+        """The data collected by rounds 1..i-1 of ``arm`` (``<stage>.data.npz``), or None."""
         from crest_train.datasets.generate import concat_bc
 
-        files = [tr.dir / "checkpoints" / f"{j}_{self.cfg.algo.name}.data.npz" for j in range(1, i)]
+        files = [tr.dir / "checkpoints" / f"{j}_{arm}.data.npz" for j in range(1, i)]
         parts = [dict(np.load(f)) for f in files if f.exists()]
         return concat_bc(*parts) if parts else None
 
-    def reset_states(self, tr: TaskRun):
+    def _fragility(self, tr: TaskRun, parent: str) -> dict[str, float]:
+        """``task/phase`` -> failure rate at sigma > 0 in ``parent``'s audit of this task."""
+        from crest_train.algos.reset_source import fragility_from_rows
+        from crest_train.audit.rows import read_rows
+
+        rows = [r for r in read_rows(self.writer.path) if r.get("task", tr.task) == tr.task]
+        return fragility_from_rows(rows, parent)
+
+    def reset_states(self, tr: TaskRun, resets: str = "crest"):
         """A task's reset source: verified train states, or the train demos' initial states."""
         from crest_train.audit.candidates import Candidate
 
-        if self.cfg.algo.resets == "crest":
+        if resets == "crest":
             return tr.resets
         return [
             Candidate(
@@ -521,16 +539,31 @@ class Runner:
                 for t, tr in self.tasks.items():
                     self.policy_reached(tr, policies[t])
             self._timed("0_base", lambda: self.audit("0_base", policies), t0)
-            for i in range(1, self.cfg.stages + 1):
-                ts = time.time()
-                name, policies = self.stage(i, policies)
-                self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
+            self.run_arms(policies)
         finally:
             for tr in self.tasks.values():
                 tr.close()
         self.info["wall_time_s"] = time.time() - t0
         (self.run_dir / "run_info.json").write_text(json.dumps(self.info, indent=2))
         return build_report(self.run_dir)
+
+    def run_arms(self, base: dict) -> None:
+        """Every arm's chain of ``stages`` rounds from the base policies, each round audited.
+
+        With several arms each chain starts from a fresh load of the base checkpoints (stages
+        fine-tune in place), so every arm branches from the same weights.
+        """
+        from crest_train.config import arm_algos
+
+        arms = arm_algos(self.cfg)
+        for n, (arm, algo) in enumerate(arms.items()):
+            policies = base if n == 0 else {t: self.base_policy(tr) for t, tr in self.tasks.items()}
+            parent = "0_base"
+            for i in range(1, self.cfg.stages + 1):
+                ts = time.time()
+                name, policies = self.stage(i, policies, arm, algo, parent)
+                self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
+                parent = name
 
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()

@@ -240,6 +240,17 @@ class AlgoConfig:
     n_episodes: int = 200
     reset_family: str = "robot_joint"
     reset_sigmas: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.03, 0.1])
+    reset_sigma_dist: str = "choice"
+    """How each episode's reset sigma is drawn (family unit: rad for robot_joint): ``choice``
+    = uniform over ``reset_sigmas``; ``uniform`` / ``log_uniform`` over ``reset_sigma_range``
+    (``log_uniform`` needs low > 0)."""
+    reset_sigma_range: list[float] = field(default_factory=lambda: [0.0, 0.1])
+    """[low, high] of the ``uniform`` / ``log_uniform`` sigma distributions (family unit)."""
+    fragility_weighted: bool = False
+    """Draw reset states toward the parent audit's fragile (task, phase) cells: weight =
+    ``fragility_floor`` + failure rate at sigma > 0 (instead of cycling the states in order)."""
+    fragility_floor: float = 0.1
+    """Weight every reset state keeps under ``fragility_weighted`` (> 0)."""
     action_noise: float = 0.1
     buffer_steps: int = 40
     finetune_steps: int = 2000
@@ -255,6 +266,21 @@ class AlgoConfig:
     """DAgger: probability that the expert's action is executed in round 1."""
     beta_decay: float = 0.5
     """DAgger: beta of round i is ``beta * beta_decay ** (i - 1)``."""
+    rl_frames: int = 4000
+    """residual_rl: env steps (frames) PPO collects in the stage (rounded up to whole batches)."""
+    rl_frames_per_batch: int = 400
+    """residual_rl: frames per collected batch (one GAE + PPO update and curriculum check)."""
+    ppo_epochs: int = 4
+    """residual_rl: passes of minibatch PPO updates over each collected batch."""
+    ppo_minibatch: int = 100
+    """residual_rl: frames per PPO minibatch (one optimizer step each)."""
+    rl_lr: float = 3e-4
+    """residual_rl: Adam learning rate of the residual actor and its value net."""
+    residual_scale: float = 0.2
+    """residual_rl: executed action = clip(base + residual_scale * residual, -1, 1)."""
+    curriculum_threshold: float = 0.8
+    """residual_rl: success rate of a batch's episodes at the current sigma that moves the
+    curriculum to the next larger of ``reset_sigmas``."""
 
     def __post_init__(self) -> None:
         from crest_train.algos import known_algos
@@ -267,6 +293,25 @@ class AlgoConfig:
             bool(self.reset_sigmas) and all(s >= 0 for s in self.reset_sigmas),
             "algo.reset_sigmas",
             f"must be non-empty and >= 0, got {list(self.reset_sigmas)}",
+        )
+        from crest_train.algos.reset_source import known_sigma_dists
+
+        _check_name("algo.reset_sigma_dist", self.reset_sigma_dist, known_sigma_dists())
+        rng = list(self.reset_sigma_range)
+        _check(
+            len(rng) == 2 and 0 <= rng[0] <= rng[1],
+            "algo.reset_sigma_range",
+            f"must be [low, high] with 0 <= low <= high, got {rng}",
+        )
+        _check(
+            self.reset_sigma_dist != "log_uniform" or rng[0] > 0,
+            "algo.reset_sigma_range",
+            f"log_uniform needs low > 0, got {rng}",
+        )
+        _check(
+            self.fragility_floor > 0,
+            "algo.fragility_floor",
+            f"must be > 0, got {self.fragility_floor}",
         )
         _check(
             self.action_noise >= 0, "algo.action_noise", f"must be >= 0, got {self.action_noise}"
@@ -290,6 +335,20 @@ class AlgoConfig:
             "algo.beta_decay",
             f"must be in [0, 1], got {self.beta_decay}",
         )
+        for name in ("rl_frames", "rl_frames_per_batch", "ppo_epochs", "ppo_minibatch"):
+            value = getattr(self, name)
+            _check(value >= 1, f"algo.{name}", f"must be >= 1, got {value}")
+        _check(self.rl_lr > 0, "algo.rl_lr", f"must be > 0, got {self.rl_lr}")
+        _check(
+            self.residual_scale > 0,
+            "algo.residual_scale",
+            f"must be > 0, got {self.residual_scale}",
+        )
+        _check(
+            0 <= self.curriculum_threshold <= 1,
+            "algo.curriculum_threshold",
+            f"must be in [0, 1], got {self.curriculum_threshold}",
+        )
 
 
 @dataclass
@@ -307,6 +366,10 @@ class WandbConfig:
         )
 
 
+TWIN_SUFFIX = "_twin"
+"""An arm named ``<algo>_twin`` is ``<algo>`` with ``resets=initial_states``."""
+
+
 @dataclass
 class Config:
     """The whole run: demos -> BC policy -> audit -> ``stages`` x (algo stage -> re-audit)."""
@@ -318,6 +381,11 @@ class Config:
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     wandb: WandbConfig = field(default_factory=WandbConfig)
     stages: int = 1
+    arms: list[str] = field(default_factory=list)
+    """Branch several interventions from the same base checkpoint and audit set: each arm is
+    an algo name (``dart``; CREST resets) or ``<algo>_twin`` (the same algo with
+    ``resets=initial_states``), trained with ``algo``'s fields (budgets shared) for ``stages``
+    rounds as its own chain ``1_<arm>``, ``2_<arm>``, ... Empty: one chain of ``algo``."""
     seed: int = 0
     progress: bool = True
     name: str = "run"
@@ -326,6 +394,11 @@ class Config:
         from pathlib import Path
 
         _check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+        from crest_train.algos import known_algos
+
+        for arm in self.arms:
+            _check_name("arms", arm.removesuffix(TWIN_SUFFIX), known_algos())
+        _check(len(set(self.arms)) == len(self.arms), "arms", f"repeated arm in {self.arms}")
         tasks = self.task.tasks
         _check(
             self.demos.path is None or len(tasks) == 1,
@@ -348,10 +421,30 @@ class Config:
             f"policy '{self.policy.type}' cannot be trained; use stages=0 (audit only)",
         )
         _check(
+            not self.arms or self.policy.trainable,
+            "arms",
+            f"policy '{self.policy.type}' cannot be trained; arms need a LeRobot policy",
+        )
+        _check(
             self.audit.executor == "serial" or self.policy.type != "expert",
             "audit.executor",
             "policy 'expert' reads the env's state: it needs audit.executor=serial",
         )
+
+
+def arm_algos(cfg: Config) -> dict[str, AlgoConfig]:
+    """The run's chains: arm name -> its algo config (``algo`` with name / resets replaced)."""
+    from dataclasses import replace
+
+    if not cfg.arms:
+        twin = TWIN_SUFFIX if cfg.algo.resets == "initial_states" else ""
+        return {cfg.algo.name + twin: cfg.algo}
+    out = {}
+    for arm in cfg.arms:
+        algo = arm.removesuffix(TWIN_SUFFIX)
+        resets = "initial_states" if arm.endswith(TWIN_SUFFIX) else "crest"
+        out[arm] = replace(cfg.algo, name=algo, resets=resets)
+    return out
 
 
 def register_configs() -> None:

@@ -30,6 +30,9 @@ class StageContext:
         round: the stage's index in the run (1 = first stage after the base policy).
         previous: data collected by the run's earlier stages (BC dataset format), aggregated
             by stages with ``aggregate_rounds`` (DAgger); None when there are none.
+        fragility: ``"task/phase"`` -> failure rate (in [0, 1]) of the parent stage's audit at
+            sigma > 0 (``reset_source.fragility_from_rows``), for ``algo.fragility_weighted``
+            resets; the app fills it; None when not asked for.
     """
 
     policy: object
@@ -41,6 +44,7 @@ class StageContext:
     progress: bool = True
     round: int = 1
     previous: dict[str, np.ndarray] | None = None
+    fragility: dict[str, float] | None = None
 
 
 @dataclass
@@ -97,4 +101,6 @@ class Stage:
         n_new = int(new["action"].shape[0]) if new else 0
         info = {"new_samples": n_new, "train_samples": int(data["action"].shape[0])}
         info["final_loss"] = float(losses[-1])
+        if getattr(self, "last_resets", None) is not None:
+            info["resets"] = self.last_resets
         return StageResult(ctx.policy, budget, info, new)

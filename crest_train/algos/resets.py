@@ -1,10 +1,16 @@
 """The shared episode loop of the stages that act from CREST resets (DART, DAgger, filtered BC).
 
-Each episode starts at a verified train-split state (cycled in order), perturbed by
-``cfg.reset_family`` at a sigma drawn from ``cfg.reset_sigmas``, and runs for the state's
-remaining steps plus ``cfg.buffer_steps`` or until the predicate fires. At every step a
-subclass chooses the executed action and the recorded label; at the end it decides whether the
-episode is kept. All draws come from ``stable_seed(ctx.seed, ...)`` generators.
+Episode i starts at reset i of a :class:`~crest_train.algos.reset_source.ResetSource` built from
+the config: a verified train-split state (cycled in order, or drawn toward the parent audit's
+fragile cells with ``cfg.fragility_weighted``), perturbed by ``cfg.reset_family`` at a sigma
+drawn from ``cfg.reset_sigma_dist`` (default ``choice`` over ``cfg.reset_sigmas``) with seed
+``stable_seed(ctx.seed, i, "reset")``. It runs for the state's remaining steps plus
+``cfg.buffer_steps`` or until the predicate fires. At every step a subclass chooses the executed
+action and the recorded label; at the end it decides whether the episode is kept. All draws come
+from ``stable_seed(ctx.seed, ...)`` generators; the sigma is drawn from the stage's own stream,
+the one its action noise comes from, in the same order as before the reset source existed, so
+default configs give the same episodes bitwise. The resets actually run are recorded in
+``last_resets`` (state_id, sigma, seed, ...), which ``Stage.train`` puts in the info.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from crest_train.algos.base import Stage, StageContext
-from crest_train.audit.perturbations import make_perturbation
+from crest_train.algos.reset_source import source_from_cfg
 from crest_train.audit.seeds import stable_seed
 
 
@@ -36,8 +42,9 @@ class ResetStage(Stage):
         """Episodes from perturbed resets until ``n_episodes`` or the label budget is spent."""
         cfg = self.cfg
         env = ctx.make_env()
-        perturb = make_perturbation(cfg.reset_family)
+        source = source_from_cfg(cfg, ctx.resets, ctx.seed, ctx.fragility)
         rng = np.random.default_rng(stable_seed(ctx.seed, self.name))
+        self.last_resets = []
         parts: dict[str, list[np.ndarray]] = {}
         steps = episodes = successes = kept = labels = 0
         for ep in tqdm(
@@ -46,11 +53,10 @@ class ResetStage(Stage):
             if cfg.label_budget and labels >= cfg.label_budget:
                 break
             episodes += 1
-            cand = ctx.resets[ep % len(ctx.resets)]
-            sigma = float(rng.choice(cfg.reset_sigmas))
-            env.restore(cand.state)
-            if sigma > 0:
-                perturb(env, sigma, np.random.default_rng(stable_seed(ctx.seed, ep, "reset")))
+            spec = source.spec(ep, rng)  # sigma from the stage's stream (pre-source order)
+            source.apply(env, spec)
+            self.last_resets.append(spec.record())
+            cand = source.resets[spec.candidate]
             ctx.expert.reset()
             self.start_episode(ctx)
             rows, success = self._episode(ctx, env, cand.remaining + cfg.buffer_steps, rng)
@@ -74,6 +80,9 @@ class ResetStage(Stage):
             "kept_episodes": kept,
         }
         return data, budget
+
+    last_resets: list[dict] | None = None
+    """The resets of the episodes the last ``collect`` ran (``ResetSpec.record`` dicts)."""
 
     expert_labels = True
     """Whether the recorded labels are the expert's (False: the policy's own actions)."""

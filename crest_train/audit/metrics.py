@@ -272,6 +272,43 @@ def per_task_stages(rows: Sequence[dict], stages: Sequence[str], upper: float) -
     return dict(out)
 
 
+def _twins_and_gaps(per: dict, crest: dict, stages: Sequence[str], upper: float) -> None:
+    """Add ``gap_closed`` and, where ``<stage>_twin`` exists, ``vs_twin`` (in place).
+
+    ``gap_closed`` = (R_upper(stage) - R_upper(base)) / (R_0(base) - R_upper(base)): the share
+    of the base policy's clean-to-perturbed gap that the stage closes (None when the base has
+    no gap). ``vs_twin`` is the paired AUC difference stage - twin (its initial-state twin).
+    """
+    if not stages:
+        return
+    key = f"{upper:g}"
+    b = per[stages[0]].get("r_sigma", {})
+    gap = b["0"]["rate"] - b[key]["rate"] if "0" in b and key in b else None
+    for s in stages[1:]:
+        r = per[s].get("r_sigma", {})
+        if gap and gap > 0 and key in r:
+            per[s]["gap_closed"] = (r[key]["rate"] - b[key]["rate"]) / gap
+        twin = f"{s}{TWIN}"
+        if twin in per and crest.get(twin) and crest.get(s):
+            per[s]["vs_twin"] = auc_gain_ci(crest[twin], crest[s], upper)
+            per[s]["vs_twin"]["twin"] = twin
+
+
+def rank_by_gain(per: dict, stages: Sequence[str]) -> dict:
+    """The fixed-clean-rate ranking: stages that hold the clean rate, by AUC gain (best first).
+
+    Returns ``{"held": [stage, ...], "not_held": [stage, ...]}``; the base is in neither.
+    """
+    later = [s for s in stages[1:] if "auc_gain_base" in per[s]]
+    held = [s for s in later if per[s].get("clean_held")]
+    held.sort(key=lambda s: -per[s]["auc_gain_base"])
+    return {"held": held, "not_held": [s for s in later if s not in held]}
+
+
+TWIN = "_twin"
+"""Stage-name suffix of an arm's initial-state twin (``config.TWIN_SUFFIX``)."""
+
+
 def run_metrics(
     rows: Sequence[dict],
     stages: Sequence[str],
@@ -280,12 +317,13 @@ def run_metrics(
     n_candidates: int | None = None,
     n_boot: int = 10_000,
     expert_states: dict | None = None,
+    parents: dict[str, str] | None = None,
 ) -> dict:
     """Metrics for every stage in order, with AUC gains and the fixed-clean-rate rule.
 
-    ``auc_gain_prev`` is against the previous stage, ``auc_gain_base`` against the first (with
-    ``auc_gain_ci``, a paired state bootstrap); ``clean_held`` says whether
-    |R_0 - R_0(base)| <= ``clean_tol`` (a fraction).
+    ``auc_gain_prev`` is against the stage's parent (``parents[stage]``; default the previous
+    stage in order), ``auc_gain_base`` against the first (with ``auc_gain_ci``, a paired state
+    bootstrap); ``clean_held`` says whether |R_0 - R_0(base)| <= ``clean_tol`` (a fraction).
     """
     by_stage = {s: [r for r in rows if r["stage"] == s] for s in stages}
     oracle = [r for r in rows if r["kind"] == "oracle_suffix"]
@@ -304,23 +342,27 @@ def run_metrics(
     }
     crest = {s: [r for r in by_stage[s] if r["kind"] == "crest"] for s in stages}
     base = per[stages[0]] if stages else None
-    prev = None
-    for s in stages:
+    parents = parents or {}
+    for j, s in enumerate(stages):
         m = per[s]
         if base is not None and s != stages[0] and "auc" in m and "auc" in base:
             m["auc_gain_base"] = m["auc"] - base["auc"]
             m["auc_gain_ci"] = auc_gain_ci(crest[stages[0]], crest[s], auc_upper)
             r0, b0 = m["r_sigma"]["0"]["rate"], base["r_sigma"]["0"]["rate"]
             m["clean_held"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
+        parent = parents.get(s, stages[j - 1] if j else None)
+        prev = per.get(parent) if parent else None
         if prev is not None and "auc" in m and "auc" in prev:
             m["auc_gain_prev"] = m["auc"] - prev["auc"]
-        prev = m
+            m["parent"] = parent
+    _twins_and_gaps(per, crest, stages, auc_upper)
     out = {
         "stages": list(stages),
         "per_stage": per,
         "auc_upper": auc_upper,
         "clean_tol": clean_tol,
     }
+    out["ranking"] = rank_by_gain(per, stages)
     tasks = per_task_stages(rows, stages, auc_upper)
     if len(tasks) > 1:
         out["per_task_stages"] = tasks

@@ -57,6 +57,50 @@ def stage_table(metrics: dict) -> list[str]:
     return lines
 
 
+def _cost(info: dict, stage: str) -> str:
+    b = info.get("budgets", {}).get(stage, {}).get("budget")
+    if not b:
+        return "—"
+    return " / ".join(f"{b.get(k, 0):,}" for k in ("env_steps", "expert_labels", "grad_steps"))
+
+
+def _gain_cell(d: dict | None) -> str:
+    if not d or not d.get("n"):
+        return "—"
+    return f"{d['estimate']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
+
+
+def intervention_table(metrics: dict, info: dict) -> list[str]:
+    """Interventions ranked by AUC gain among the stages that hold the clean rate (markdown).
+
+    Stages that do not hold it come last, marked; ``cost`` is env steps / expert labels /
+    gradient steps of the stage (summed over tasks).
+    """
+    per, upper, rank = metrics["per_stage"], metrics["auc_upper"], metrics.get("ranking")
+    if not rank or len(rank["held"]) + len(rank["not_held"]) < 2:
+        return []
+    sig = ["0", "0.01", f"{upper:g}"]
+    head = ["rank", "intervention"] + [f"R_{s}" for s in dict.fromkeys(sig)]
+    head += [f"AUC[0,{upper:g}]", "AUC gain vs base (paired 95% CI)", "task-clustered 95% CI"]
+    head += ["gap closed", "vs initial-state twin", "clean held", "cost (env / labels / grad)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    base = metrics["stages"][0]
+    order = [(str(i + 1), s) for i, s in enumerate(rank["held"])]
+    order = [("—", base)] + order + [("not held", s) for s in rank["not_held"]]
+    for r, s in order:
+        m = per[s]
+        ci = m.get("auc_gain_ci") or {}
+        gap = m.get("gap_closed")
+        cells = [r, f"`{s}`"] + [_pct(m["r_sigma"].get(x)) for x in dict.fromkeys(sig)]
+        cells += [f"{m['auc']:.3f}" if "auc" in m else "n/a", _gain_cell(ci)]
+        cells += [_gain_cell(ci.get("task_clustered")), "—" if gap is None else f"{gap:.0%}"]
+        cells += [_gain_cell(m.get("vs_twin"))]
+        cells += ["—" if s == base else ("yes" if m.get("clean_held") else "**no**")]
+        cells.append(_cost(info, s))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def per_task_stage_table(metrics: dict) -> list[str]:
     """A suite's tasks x stages: official start, R_0 and AUC per task (markdown lines)."""
     pts = metrics.get("per_task_stages")
@@ -261,6 +305,18 @@ def render_markdown(metrics: dict, info: dict) -> str:
         f"{100 * metrics['clean_tol']:g} points of the base stage.",
         "",
     ]
+    ranked = intervention_table(metrics, info)
+    if ranked:
+        out += ["## Interventions, ranked at a fixed clean rate", ""] + ranked
+        out += [
+            "",
+            "Ranked by AUC gain among the stages whose R_0 stays within "
+            f"{100 * metrics['clean_tol']:g} points of the base; 'gap closed' is the share of "
+            f"the base's R_0 - R_{metrics['auc_upper']:g} gap closed at "
+            f"sigma {metrics['auc_upper']:g}; 'vs initial-state twin' is the paired AUC "
+            "difference against the same algo trained from official starts only.",
+            "",
+        ]
     if info.get("base_training"):
         out += ["## Base policy training", "", "| task | demos | frames | BC steps | time (s) |"]
         out += ["|---|---|---|---|---|"]
@@ -493,8 +549,12 @@ def build_report(run_dir: str | Path) -> dict:
         cfg.get("clean_tol", 0.02),
         n_candidates=info.get("candidates"),
         expert_states=expert_states(run_dir / "verified.json"),
+        parents=info.get("parents"),
     )
     metrics["wall_time_s"] = info.get("wall_time_s")
+    for s, b in info.get("budgets", {}).items():  # env steps / labels / grad steps per stage
+        if s in metrics["per_stage"]:
+            metrics["per_stage"][s]["budget"] = b["budget"]
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
     (run_dir / "report.md").write_text(render_markdown(metrics, info))
     plot_r_sigma(metrics, run_dir / "r_sigma.png")

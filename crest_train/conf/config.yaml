@@ -10,3 +10,6 @@ defaults:
 hydra:
   job:
     chdir: false
+  callbacks:
+    collect:  # after a multirun (-m algo=dart,dagger): one ranked comparison in <sweep>/compare
+      _target_: crest_train.compare.CollectOnMultirunEnd
