@@ -1,0 +1,27 @@
+# @package _global_
+# Every intervention and its initial-state twin, branched from the same base checkpoints and
+# audited on the same matched states of the default suite; report.md ranks them by AUC gain
+# among the stages that hold the clean rate. Budgets are shared: every expert-labelling arm
+# spends algo.label_budget labels per task (bc, dart, dagger), filtered_bc keeps at most that
+# many of the policy's own frames, residual_rl collects algo.rl_frames env steps per task;
+# every BC-type arm fine-tunes algo.finetune_steps gradient steps.
+defaults:
+  - override /task: suite_default
+  - override /audit: thin
+name: compare_interventions
+stages: 1
+arms: [bc, dart, dart_twin, dagger, dagger_twin, filtered_bc, filtered_bc_twin,
+       residual_rl, residual_rl_twin]
+demos:
+  n_train: 40
+  n_audit: 4
+audit:
+  phases: [0.5, 0.75]
+  sigmas: [0.01, 0.03]  # rad
+  n_seeds: 2
+  official_starts: 10
+algo:
+  n_episodes: 100
+  label_budget: 3000
+  finetune_steps: 1000
+  rl_frames: 3000
