@@ -38,7 +38,7 @@ def test_experiment_presets_differ():
 @pytest.mark.parametrize(
     "override,message",
     [
-        ("algo.name=foo", "unknown algo 'foo'; known: bc, dagger, dart, filtered_bc"),
+        ("algo.name=foo", "unknown algo 'foo'; known: bc, dagger, dart, filtered_bc, residual_rl"),
         ("task.name=foo", "unknown task 'foo'; known: .*lift"),
         ("audit.family=foo", "unknown audit.family 'foo'; known: action_noise, .*robot_joint"),
         ("policy.type=foo", "unknown policy 'foo'; known:"),

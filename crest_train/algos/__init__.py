@@ -37,4 +37,10 @@ def make_algo(name: str, cfg):
     return _ALGOS[name](cfg)
 
 
-from crest_train.algos import bc, dagger, dart, filtered_bc  # noqa: E402,F401  (registers)
+from crest_train.algos import (  # noqa: E402,F401  (registers)
+    bc,
+    dagger,
+    dart,
+    filtered_bc,
+    residual_rl,
+)

@@ -115,7 +115,16 @@ def make_policy(name: str, **kwargs: Any) -> Policy:
 
 
 def load_policy(path: str, device: str | None = None) -> Policy:
-    """A ``LeRobotPolicy`` from a saved directory (ours or LeRobot's)."""
+    """A saved policy: ``ResidualPolicy`` if ``path/residual.json`` exists, else ``LeRobotPolicy``.
+
+    A ``LeRobotPolicy`` directory may be ours or LeRobot's.
+    """
+    from pathlib import Path
+
+    if (Path(path) / "residual.json").exists():
+        from crest_train.policies.residual import ResidualPolicy
+
+        return ResidualPolicy.load(path, device=device)
     from crest_train.policies.lerobot_policy import LeRobotPolicy
 
     return LeRobotPolicy.from_pretrained(path, device=device)

@@ -32,7 +32,7 @@ def ctx():
 
 def test_unknown_algo_lists_known():
     with pytest.raises(
-        ValueError, match="unknown algo 'foo'; known: bc, dagger, dart, filtered_bc"
+        ValueError, match="unknown algo 'foo'; known: bc, dagger, dart, filtered_bc, residual_rl"
     ):
         make_algo("foo", AlgoConfig())
 

@@ -53,4 +53,4 @@ def test_bad_override_is_one_line_error(tmp_path):
     cmd = [sys.executable, "-m", "crest_train", "algo.name=foo", f"hydra.run.dir={tmp_path}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
-    assert "unknown algo 'foo'; known: bc, dagger, dart, filtered_bc" in proc.stderr
+    assert "unknown algo 'foo'; known: bc, dagger, dart, filtered_bc, residual_rl" in proc.stderr

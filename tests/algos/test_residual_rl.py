@@ -1,0 +1,160 @@
+"""Residual RL (torchrl PPO over the frozen policy) from CREST resets on the real simulator."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from crest_train.algos import make_algo
+from crest_train.algos.base import StageContext
+from crest_train.algos.residual_ppo import (
+    SigmaCurriculum,
+    build_actor,
+    initial_policy,
+    make_collector,
+    make_residual_env,
+)
+from crest_train.app import verified_set
+from crest_train.config import AlgoConfig
+from crest_train.datasets.generate import bc_arrays, generate_demos
+from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
+from crest_train.envs.experts import make_expert
+from crest_train.policies import load_policy, make_policy
+from crest_train.policies.bc import train_bc
+from crest_train.policies.residual import ResidualPolicy
+
+torch.set_num_threads(1)
+
+CFG = AlgoConfig(
+    name="residual_rl",
+    reset_sigmas=[0.03, 0.0, 0.01],  # levels are sorted: 0, 0.01, 0.03
+    buffer_steps=5,
+    rl_frames=240,
+    rl_frames_per_batch=80,  # 3 batches; each ends >= 3 episodes (horizons <= 23 steps)
+    ppo_epochs=2,
+    ppo_minibatch=30,  # 80 frames -> 3 minibatches (the last one 20)
+    curriculum_threshold=0.0,  # any finished episode at the current level advances
+)
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    demos = generate_demos(
+        lambda: make_env("lift"), make_expert("lift"), 2, seed=21, progress=False
+    )
+    env = make_env("lift")
+    _, _, resets = verified_set(env, demos, [0.5, 0.75], 10, progress=False)
+    data = bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY))
+    policy = make_policy("crest_mlp", data=data, seed=0)
+    train_bc(policy, data, steps=50, batch_size=64, seed=0, progress=False)
+    return StageContext(
+        policy=policy,
+        resets=resets,
+        make_env=lambda: make_env("lift"),
+        expert=None,  # unused: the reward is the predicate
+        demo_data=data,
+        seed=3,
+        progress=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def result(ctx):
+    return make_algo("residual_rl", CFG).train(ctx)
+
+
+def test_config_validates_rl_fields():
+    with pytest.raises(ValueError, match="algo.ppo_minibatch"):
+        AlgoConfig(ppo_minibatch=0)
+    with pytest.raises(ValueError, match="algo.curriculum_threshold"):
+        AlgoConfig(curriculum_threshold=1.5)
+
+
+def test_first_action_is_the_frozen_policy(ctx):
+    policy = initial_policy(CFG, ctx)
+    env = make_residual_env(CFG, ctx, policy, SigmaCurriculum(CFG.reset_sigmas, 0.0))
+    check_env_specs(env)  # a reset and 3 random steps against the declared specs
+    env.reset()
+    obs = {k: np.asarray(v, np.float32)[None] for k, v in env.sim.observation().items()}
+    ctx.policy.reset(1)
+    base = ctx.policy.act(obs)
+    policy.reset(1)
+    np.testing.assert_array_equal(policy.act(obs), base)
+    # the collector's Gaussian is centred on a zero residual everywhere in the first batch
+    collector = make_collector(
+        replace(CFG, rl_frames=20, rl_frames_per_batch=20),
+        env,
+        build_actor(policy.net, env.action_spec),
+    )
+    batch = next(iter(collector))
+    assert torch.equal(batch["loc"], torch.zeros(20, 7))
+    assert torch.allclose(batch["scale"], torch.full((20, 7), 0.5))
+    collector.shutdown()
+
+
+def test_budget_counts_and_loss_changes(result, ctx):
+    n_batches = math.ceil(CFG.rl_frames / CFG.rl_frames_per_batch)
+    per_epoch = math.ceil(CFG.rl_frames_per_batch / CFG.ppo_minibatch)
+    b = result.budget
+    assert b["env_steps"] == n_batches * CFG.rl_frames_per_batch == 240
+    assert b["grad_steps"] == n_batches * CFG.ppo_epochs * per_epoch == 18
+    assert b["expert_labels"] == 0 and 0 <= b["successes"] <= b["episodes"]
+    assert b["episodes"] >= n_batches * 3
+    losses = result.info["losses"]
+    assert len(losses) == n_batches and all(np.isfinite(losses))
+    assert len(set(losses)) == n_batches and result.info["final_loss"] == losses[-1]
+    policy = result.policy
+    assert isinstance(policy, ResidualPolicy) and policy.base is ctx.policy
+    assert policy.net.loc.weight.abs().max() > 0  # PPO moved the zero-initialised mean
+    assert policy.policy_id.startswith(ctx.policy.policy_id + "+res-")
+    assert policy.policy_id != initial_policy(CFG, ctx).policy_id
+
+
+def test_curriculum_advances_at_threshold_zero(result):
+    trace = result.info["curriculum"]
+    assert [t["sigma"] for t in trace] == [0.0, 0.01, 0.03]
+    assert [t["advanced"] for t in trace] == [True, True, False]  # the last level stays
+    assert all(t["episodes"] >= 1 for t in trace)
+
+
+def test_curriculum_stays_at_first_level_above_one(ctx):
+    cfg = replace(CFG, rl_frames=160)
+    cfg.curriculum_threshold = 1.01  # past the config's [0, 1] check: no rate reaches it
+    trace = make_algo("residual_rl", cfg).train(ctx).info["curriculum"]
+    assert [t["sigma"] for t in trace] == [0.0, 0.0]
+    assert not any(t["advanced"] for t in trace)
+
+
+@pytest.mark.slow
+def test_same_seed_is_bitwise_identical(result, ctx):
+    again = make_algo("residual_rl", CFG).train(ctx)
+    a, b = result.policy.net.state_dict(), again.policy.net.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert again.info["curriculum"] == result.info["curriculum"]
+    assert again.info["losses"] == result.info["losses"]
+    assert again.budget == result.budget
+
+
+def test_save_load_round_trip_and_second_stage_continues(result, ctx, tmp_path):
+    result.policy.save(tmp_path / "ckpt")
+    assert (tmp_path / "ckpt" / "base" / "config.json").exists()
+    loaded = load_policy(str(tmp_path / "ckpt"))
+    assert isinstance(loaded, ResidualPolicy) and loaded.policy_id == result.policy.policy_id
+    env = ctx.make_env()
+    env.restore(ctx.resets[0].state)
+    result.policy.reset(1)
+    loaded.reset(1)
+    for _ in range(5):
+        obs = {k: np.asarray(v, np.float32)[None] for k, v in env.observation().items()}
+        a = result.policy.act(obs)
+        np.testing.assert_array_equal(loaded.act(obs), a)
+        env.step(a[0].astype(np.float64))
+    # a second residual stage keeps training the same residual on the same base (no nesting)
+    second = make_algo("residual_rl", replace(CFG, rl_frames=80)).train(replace(ctx, policy=loaded))
+    assert second.policy is loaded and not isinstance(second.policy.base, ResidualPolicy)
+    assert second.policy.policy_id != result.policy.policy_id
