@@ -83,6 +83,41 @@ def test_run_metrics_gain_and_clean_rule():
     assert d2["auc_gain_prev"] == pytest.approx(d2["auc"] - d1["auc"])
 
 
+def test_branches_rank_by_gain_among_clean_held_stages(tmp_path):
+    rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10}, 20)  # R_0 0.90, gap 0.40
+    rows += _rows("1_dart", {0.0: 18, 0.01: 17, 0.03: 15}, 20)  # held, big gain
+    rows += _rows("1_dart_twin", {0.0: 19, 0.01: 16, 0.03: 11}, 20)  # R_0 0.95: +5 points, held
+    rows += _rows("1_bc", {0.0: 17, 0.01: 16, 0.03: 12}, 20)  # 0.85: 5 points down
+    rows += _rows("1_dagger", {0.0: 20, 0.01: 20, 0.03: 20}, 20)  # best AUC, R_0 up 10 points
+    stages = ["0_base", "1_dart", "1_dart_twin", "1_bc", "1_dagger"]
+    parents = {s: "0_base" for s in stages[1:]}
+    m = run_metrics(rows, stages, clean_tol=0.05, parents=parents, n_boot=200)
+    per = m["per_stage"]
+    # |R_0 - 0.90| <= 0.05 holds for dart (0), twin (+0.05), bc (-0.05); not dagger (+0.10).
+    assert [per[s]["clean_held"] for s in stages[1:]] == [True, True, True, False]
+    assert m["ranking"]["not_held"] == ["1_dagger"]
+    gains = {s: per[s]["auc_gain_base"] for s in stages[1:]}
+    assert m["ranking"]["held"] == sorted(m["ranking"]["held"], key=lambda s: -gains[s])
+    assert m["ranking"]["held"][0] == "1_dart"
+    # gap closed at 0.03: (0.75 - 0.50) / (0.90 - 0.50) = 0.625
+    assert per["1_dart"]["gap_closed"] == pytest.approx(0.625)
+    assert per["1_bc"]["gap_closed"] == pytest.approx((0.60 - 0.50) / 0.40)
+    # every stage's parent is the base: gain vs parent equals gain vs base
+    assert per["1_bc"]["auc_gain_prev"] == pytest.approx(gains["1_bc"])
+    vs = per["1_dart"]["vs_twin"]
+    assert vs["twin"] == "1_dart_twin"
+    assert vs["estimate"] == pytest.approx(per["1_dart"]["auc"] - per["1_dart_twin"]["auc"])
+    assert "vs_twin" not in per["1_bc"]
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    info = {"stages": stages, "parents": parents, "audit": {"clean_tol": 0.05}}
+    (tmp_path / "run_info.json").write_text(json.dumps(info))
+    md = tmp_path / "report.md"
+    build_report(tmp_path)
+    text = md.read_text()
+    table = text.split("## Interventions, ranked at a fixed clean rate")[1]
+    assert table.index("| 1 | `1_dart` |") < table.index("| not held | `1_dagger` |")
+
+
 def test_build_report_from_rows_alone(tmp_path):
     rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10, 0.1: 3}, 20)
     rows += _rows("1_dart", {0.0: 19, 0.01: 17, 0.03: 15, 0.1: 6}, 20)
