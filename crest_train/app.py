@@ -401,7 +401,6 @@ class Runner:
         from crest_train.algos.base import StageContext
         from crest_train.datasets.generate import bc_arrays
         from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
-        from crest_train.envs.experts import make_expert
         from crest_train.policies import load_policy
 
         ckpt = tr.dir / "checkpoints" / f"{i}_{arm}"
@@ -413,7 +412,7 @@ class Runner:
                 policy=policy,
                 resets=self.reset_states(tr, algo.resets),
                 make_env=tr.make_env,
-                expert=make_expert(tr.task),
+                expert=self.labeller(tr, algo),
                 demo_data=bc_arrays(tr.train_demos, (STATE_KEY, ENV_STATE_KEY)),
                 seed=self.cfg.seed + 1000 * i,
                 progress=self.progress,
@@ -438,6 +437,16 @@ class Runner:
         files = [tr.dir / "checkpoints" / f"{j}_{arm}.data.npz" for j in range(1, i)]
         parts = [dict(np.load(f)) for f in files if f.exists()]
         return concat_bc(*parts) if parts else None
+
+    @staticmethod
+    def labeller(tr: TaskRun, algo):
+        """The stage's expert: the task's scripted one, or the demo-tracking labeller."""
+        from crest_train.envs.experts import make_expert
+        from crest_train.envs.experts.corrective import CorrectiveLabeller
+
+        if algo.expert == "corrective":
+            return CorrectiveLabeller(tr.train_demos)
+        return make_expert(tr.task)
 
     def _fragility(self, tr: TaskRun, parent: str) -> dict[str, float]:
         """``task/phase`` -> failure rate at sigma > 0 in ``parent``'s audit of this task."""

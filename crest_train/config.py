@@ -259,6 +259,10 @@ class AlgoConfig:
     resets: str = "crest"
     """Where episodes start: ``crest`` (verified mid-task train states) or ``initial_states``
     (the train demos' own initial states only: the twin that shows what CREST resets add)."""
+    expert: str = "scripted"
+    """The labeller: ``scripted`` (the built-in task's scripted expert) or ``corrective`` (the
+    demo-tracking corrective expert: servo toward the reset state's own demo, for any demo
+    file; ``bc`` needs ``scripted``: it records fresh demos from new starts)."""
     label_budget: int = 0
     """Expert labels a stage may collect (0: ``n_episodes`` decides); equal budgets make
     algos comparable."""
@@ -325,6 +329,16 @@ class AlgoConfig:
             self.resets in ("crest", "initial_states"),
             "algo.resets",
             f"must be crest or initial_states, got '{self.resets}'",
+        )
+        _check(
+            self.expert in ("scripted", "corrective"),
+            "algo.expert",
+            f"must be scripted or corrective, got '{self.expert}'",
+        )
+        _check(
+            self.expert == "scripted" or self.name != "bc",
+            "algo.expert",
+            "bc records fresh demos from new starts: it needs the scripted expert",
         )
         _check(
             self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}"

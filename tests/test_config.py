@@ -54,11 +54,41 @@ def test_experiment_presets_differ():
         ("audit.executor=cluster", "unknown audit.executor 'cluster'; known: process, ray"),
         ("demos.path=/nonexistent/demos.hdf5", "demos.path: no file at '/nonexistent/"),
         ("policy.checkpoint=/nonexistent/%task%", "policy.checkpoint: no checkpoint at"),
+        ("algo.expert=oracle", "algo.expert: must be scripted or corrective"),
+        ("algo=bc algo.expert=corrective", "algo.expert: bc records fresh demos"),
+        ("arms=[dart,foo]", "unknown arms 'foo'; known: bc, dagger"),
+        ("arms=[dart,dart]", "arms: repeated arm"),
+        ("algo.reset_sigma_dist=gamma", "unknown algo.reset_sigma_dist 'gamma'"),
+        ("algo.curriculum_threshold=2", "algo.curriculum_threshold: must be in"),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("(", r"\(")):
-        to_config(_compose([override]))
+        to_config(_compose(override.split()))
+
+
+def test_arms_resolve_to_algo_configs():
+    from crest_train.config import arm_algos
+
+    cfg = to_config(_compose(["arms=[dart,dagger_twin]", "algo.label_budget=77"]))
+    arms = arm_algos(cfg)
+    assert list(arms) == ["dart", "dagger_twin"]
+    assert (arms["dagger_twin"].name, arms["dagger_twin"].resets) == ("dagger", "initial_states")
+    assert arms["dart"].resets == "crest" and arms["dagger_twin"].label_budget == 77
+    twin = to_config(_compose(["algo.resets=initial_states"]))
+    assert list(arm_algos(twin)) == ["dart_twin"]
+
+
+def test_compare_interventions_preset():
+    cfg = to_config(_compose(["+experiment=compare_interventions"]))
+    assert cfg.task.name == "suite_default" and len(cfg.arms) == 9
+    assert {a.removesuffix("_twin") for a in cfg.arms} == {
+        "bc",
+        "dart",
+        "dagger",
+        "filtered_bc",
+        "residual_rl",
+    }
 
 
 def test_unknown_key_is_rejected():

@@ -57,6 +57,8 @@ class ResetStage(Stage):
             source.apply(env, spec)
             self.last_resets.append(spec.record())
             cand = source.resets[spec.candidate]
+            if hasattr(ctx.expert, "start"):  # a demo-tracking labeller follows the state's demo
+                ctx.expert.start(cand)
             ctx.expert.reset()
             self.start_episode(ctx)
             rows, success = self._episode(ctx, env, cand.remaining + cfg.buffer_steps, rng)

@@ -13,10 +13,12 @@ from crest_train.envs.experts import make_expert
 
 
 @pytest.fixture(scope="module")
-def ctx():
-    demos = generate_demos(
-        lambda: make_env("lift"), make_expert("lift"), 2, seed=11, progress=False
-    )
+def demos():
+    return generate_demos(lambda: make_env("lift"), make_expert("lift"), 2, seed=11, progress=False)
+
+
+@pytest.fixture(scope="module")
+def ctx(demos):
     env = make_env("lift")
     _, _, resets = verified_set(env, demos, [0.5, 0.75], 10)
     return StageContext(
@@ -75,3 +77,29 @@ def test_label_budget_matches_data_across_algos(ctx):
     assert dart["action"].shape[0] == bc["action"].shape[0] == budget
     assert d_budget["expert_labels"] == b_budget["expert_labels"] == budget
     assert set(dart) == set(bc)
+
+
+def test_dart_with_the_corrective_labeller_tracks_each_states_demo(ctx, demos):
+    from dataclasses import replace
+
+    from crest_train.envs.experts.corrective import CorrectiveLabeller
+
+    labeller = CorrectiveLabeller(demos)
+    cctx = replace(ctx, expert=labeller)
+    cfg = AlgoConfig(n_episodes=2, reset_sigmas=[0.03], action_noise=0.05, buffer_steps=20)
+    data, budget = make_algo("dart", cfg).collect(cctx)
+    assert budget["expert_labels"] == data["action"].shape[0] > 0
+    assert budget["successes"] >= 1  # the servo label completes lift from a perturbed state
+    # The first label is the servo toward the reset state's own demo at its index.
+    env = ctx.make_env()
+    env.restore(ctx.resets[0].state)
+    from crest_train.audit.perturbations import make_perturbation
+    from crest_train.audit.seeds import stable_seed
+
+    make_perturbation("robot_joint")(env, 0.03, np.random.default_rng(stable_seed(5, 0, "reset")))
+    fresh = CorrectiveLabeller(demos)
+    fresh.start(ctx.resets[0])
+    np.testing.assert_allclose(data["action"][0], fresh.action(env), atol=1e-6)
+    assert fresh.expert.demo.name == ctx.resets[0].demo
+    dart, _ = make_algo("dart", cfg).collect(ctx)  # the scripted expert labels differently
+    assert not np.allclose(dart["action"][0], data["action"][0])

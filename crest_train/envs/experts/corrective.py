@@ -249,3 +249,39 @@ class DemoTrackingExpert:
         g = min(i + p.grip_lookahead, T - 1)
         grip = float(self.demo.actions[g, -1])
         return servo(env, poses.pos[j], poses.mat[j], grip, p.pos_gain, p.rot_gain)
+
+
+class CorrectiveLabeller:
+    """The demo-tracking expert as a stage's labeller, for any demo file (no scripted expert).
+
+    At each reset (``start(candidate)``) it tracks the candidate's own demo from the
+    candidate's index ``k``; ``action(env)`` is the closed-loop servo label (``label``): the
+    OSC_POSE delta toward the demo's grip-site pose ``lookahead`` steps past the nearest
+    index, with the demo's gripper command. It never switches to open-loop replay, so every
+    label depends on the visited state (DART's noisy execution and DAgger's learner-driven
+    states both get state-dependent corrections).
+
+    Args:
+        demos: the demos the reset states came from (train split), by ``Demo.name``.
+        params: tracking gains and tolerances (``TrackingParams`` defaults).
+    """
+
+    def __init__(self, demos, params: TrackingParams | None = None):
+        self.demos = {d.name: d for d in demos}
+        if not self.demos:
+            raise ValueError("CorrectiveLabeller needs at least one demo")
+        self.expert = DemoTrackingExpert(next(iter(self.demos.values())), 0, params)
+
+    def start(self, candidate) -> None:
+        """Track ``candidate.demo`` from index ``candidate.k`` (raises on an unknown demo)."""
+        if candidate.demo not in self.demos:
+            raise KeyError(f"reset state {candidate.state_id}: demo '{candidate.demo}' unknown")
+        self.expert.track(self.demos[candidate.demo], candidate.k)
+
+    def reset(self) -> None:
+        """Restart tracking at the current candidate's index."""
+        self.expert.reset()
+
+    def action(self, env) -> np.ndarray:
+        """The servo label (7,) in [-1, 1] at the env's current state."""
+        return self.expert.label(env)
