@@ -101,6 +101,9 @@ class Stage:
         n_new = int(new["action"].shape[0]) if new else 0
         info = {"new_samples": n_new, "train_samples": int(data["action"].shape[0])}
         info["final_loss"] = float(losses[-1])
+        k = max(1, len(losses) // 10)  # mean loss of the first / last tenth of the steps
+        info["loss_first"] = float(np.mean(losses[:k]))
+        info["loss_last"] = float(np.mean(losses[-k:]))
         if getattr(self, "last_resets", None) is not None:
             info["resets"] = self.last_resets
         return StageResult(ctx.policy, budget, info, new)

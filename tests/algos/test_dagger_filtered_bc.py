@@ -97,3 +97,27 @@ def test_filtered_bc_keeps_only_successes_and_they_replay(ctx):
     for a in data["action"][data["episode_index"] == ep]:
         env.step(a.astype(np.float64))
     assert env.success()  # the kept labels are the executed actions of a successful episode
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["bc", "dart", "dagger", "filtered_bc"])
+def test_each_bc_type_algo_makes_progress_and_reproduces(ctx, name):
+    """A tiny stage: the data grow as specified, the loss falls, a seed gives the same policy."""
+    cfg = replace(CFG, name=name, n_episodes=3, action_noise=0.05, finetune_steps=60, batch_size=64)
+
+    def run():
+        data = ctx.demo_data
+        policy = make_policy("crest_mlp", data=data, seed=0)
+        train_bc(policy, data, steps=30, batch_size=64, seed=0, progress=False)
+        return make_algo(name, cfg).train(replace(ctx, policy=policy))
+
+    a, b = run(), run()
+    n_demo = ctx.demo_data["action"].shape[0]
+    assert a.info["train_samples"] == n_demo + a.info["new_samples"]
+    assert a.info["new_samples"] == (a.data["action"].shape[0] if a.data else 0)
+    if name != "filtered_bc":  # filtered BC may keep no episode of a weak policy
+        assert a.info["new_samples"] > 0
+    assert a.info["loss_last"] < a.info["loss_first"]
+    assert a.budget["grad_steps"] == 60
+    assert a.policy.policy_id == b.policy.policy_id  # same seed, same weights
+    assert a.budget == b.budget
