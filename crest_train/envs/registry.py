@@ -1,11 +1,14 @@
 """Task registry: task name -> factory returning a ``SimEnv``.
 
 Factories import their simulator lazily, so listing or registering tasks costs no robosuite
-import (~1.5 s).
+import (~1.5 s). Task families too many to list (LIBERO's ``libero_<suite>/<i>``) are resolved
+by name at ``make_env`` time through ``register_task_resolver``; nothing imports LIBERO unless
+such a task is built.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 
 from crest_train.envs.base import SimEnv
@@ -13,6 +16,12 @@ from crest_train.envs.tasks import TASK_SPECS
 
 TASKS: dict[str, Callable[..., SimEnv]] = {}
 """Registered tasks: name -> factory(**kwargs) -> SimEnv."""
+
+TaskResolver = Callable[[str], Callable[..., SimEnv] | None]
+"""Task name -> factory, or None when the name is not the resolver's."""
+
+TASK_RESOLVERS: list[tuple[str, TaskResolver]] = []
+"""Resolvers for unregistered names, tried in order: (pattern description, resolver)."""
 
 
 def register_task(name: str) -> Callable[[Callable[..., SimEnv]], Callable[..., SimEnv]]:
@@ -44,11 +53,36 @@ def make_env(task: str, **kwargs) -> SimEnv:
         **kwargs: passed to the task's factory (e.g. ``horizon``, robosuite env kwargs).
 
     Raises:
-        ValueError: ``task`` is not registered.
+        ValueError: ``task`` is neither registered nor resolved (``register_task_resolver``).
     """
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; known: {', '.join(sorted(TASKS))}")
-    return TASKS[task](**kwargs)
+    factory = TASKS.get(task) or resolve_task(task)
+    if factory is None:
+        patterns = "".join(f", {pattern}" for pattern, _ in TASK_RESOLVERS)
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(sorted(TASKS))}{patterns}")
+    return factory(**kwargs)
+
+
+def register_task_resolver(pattern: str) -> Callable[[TaskResolver], TaskResolver]:
+    """Decorator registering a resolver for task names not in ``TASKS``.
+
+    Args:
+        pattern: the names it resolves, for error messages (``libero_<suite>/<i>``).
+    """
+
+    def decorator(resolver: TaskResolver) -> TaskResolver:
+        TASK_RESOLVERS.append((pattern, resolver))
+        return resolver
+
+    return decorator
+
+
+def resolve_task(task: str) -> Callable[..., SimEnv] | None:
+    """The factory of an unregistered task name from the resolvers, or None."""
+    for _, resolver in TASK_RESOLVERS:
+        factory = resolver(task)
+        if factory is not None:
+            return factory
+    return None
 
 
 def _robosuite_factory(name: str) -> Callable[..., SimEnv]:
@@ -64,3 +98,21 @@ def _robosuite_factory(name: str) -> Callable[..., SimEnv]:
 
 for _name in TASK_SPECS:
     register_task(_name)(_robosuite_factory(_name))
+
+
+_LIBERO_TASK = re.compile(r"^libero_[A-Za-z0-9_.]+/\d+$")  # == libero_env.LIBERO_TASK_RE
+
+
+@register_task_resolver("libero_<suite>/<i>")
+def _libero_resolver(name: str) -> Callable[..., SimEnv] | None:
+    """LIBERO task ``i`` of ``suite`` (``libero_object/0``): ``LiberoEnv``, imported lazily."""
+    if _LIBERO_TASK.match(name) is None:
+        return None
+
+    def factory(**kwargs) -> SimEnv:
+        from crest_train.envs.libero_env import LiberoEnv
+
+        return LiberoEnv(name, **kwargs)
+
+    factory.__name__ = f"make_{name}"
+    return factory
