@@ -14,7 +14,7 @@ arms: [bc, dart, dart_twin, dagger, dagger_twin, filtered_bc, filtered_bc_twin,
        residual_rl, residual_rl_twin]
 demos:
   n_train: 40
-  n_audit: 4
+  n_audit: 8
 audit:
   phases: [0.5, 0.75]
   sigmas: [0.01, 0.03]  # rad
