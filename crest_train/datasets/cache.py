@@ -52,12 +52,12 @@ def code_hash(task: str) -> str:
     from importlib.metadata import version
 
     from crest_train.datasets import generate
-    from crest_train.envs import robosuite_env, tasks
+    from crest_train.envs import fast_step, robosuite_env, tasks
     from crest_train.envs.experts import common, make_expert
 
     expert_module = sys.modules[type(make_expert(task)).__module__]
     h = hashlib.sha256()
-    for module in (expert_module, common, generate, robosuite_env, tasks):
+    for module in (expert_module, common, generate, robosuite_env, fast_step, tasks):
         h.update(Path(inspect.getsourcefile(module)).read_bytes())
     h.update(f"robosuite=={version('robosuite')} mujoco=={version('mujoco')}".encode())
     return h.hexdigest()[:12]

@@ -16,6 +16,9 @@ the last substep's integration). Here ``step`` runs robosuite's own substep loop
 ``_pre_action``, ``mj_step``) without the per-substep observable bookkeeping, then
 ``observation()`` runs ``mj_forward`` and reads robosuite's observables with ``force_update``:
 the obs always describes the current state, and ``step(a)`` returns exactly ``observation()``.
+By default (``fast_step=True``) the substeps run through ``envs.fast_step``: MuJoCo's split
+``mj_step1`` / ``mj_step2`` around the controller instead of three forward passes, bitwise the
+same state, observations and robosuite internals (``fast_step=False``: the loop as written).
 
 Images (``cameras=("agentview", "wrist")``): ``observation()`` then also renders each camera
 offscreen, as ``observation.images.<camera>`` (RGB, top row first, uint8 (H, W, 3); ``wrist`` is
@@ -37,6 +40,7 @@ import numpy as np
 
 from crest_train.envs import cameras as _cameras
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation, SimState
+from crest_train.envs.fast_step import FastStepper
 from crest_train.envs.tasks import TASK_SPECS, TaskSpec, spec_for_env_name
 from crest_train.envs.threads import limit_blas_threads
 
@@ -133,6 +137,9 @@ class RobosuiteEnv:
             (``agentview``, ``wrist`` = ``robot0_eye_in_hand``, or any robosuite camera name);
             empty (the default): state only, no GL needed.
         camera_size: image (height, width) in pixels, or an int for square images.
+        fast_step: step with ``envs.fast_step`` (the default): the same substeps without the
+            redundant forward passes and per-call lookups, bitwise equal to the stock loop;
+            False runs robosuite's substep loop as written (not recorded in ``env_args``).
         **env_kwargs: extra ``robosuite.make`` keyword arguments (override the defaults; the
             renderer flags and ``ignore_done`` are always forced off / on; ``cameras`` are not
             recorded in ``env_args``).
@@ -151,6 +158,7 @@ class RobosuiteEnv:
         horizon: int | None = None,
         cameras: Sequence[str] = (),
         camera_size: int | tuple[int, int] = (128, 128),
+        fast_step: bool = True,
         **env_kwargs,
     ):
         if task not in TASK_SPECS:
@@ -168,6 +176,8 @@ class RobosuiteEnv:
         self._xml: str = ""
         self._xml_source: str | None = None
         self._reset_cache: OrderedDict[int, SimState] = OrderedDict()
+        self.fast_step = bool(fast_step)
+        self._fast_stepper = FastStepper()
         self.env = self._make_robosuite_env()
         self._disable_unused_observables()
         self._check_camera_names()
@@ -297,6 +307,9 @@ class RobosuiteEnv:
     def step(self, action: np.ndarray) -> Observation:
         """Apply one 20 Hz control step: robosuite's substep loop, then a fresh observation.
 
+        With ``fast_step`` (the default) the substeps run through ``envs.fast_step`` (bitwise
+        the same result, about half the time); otherwise robosuite's loop as written.
+
         Args:
             action: (7,) OSC_POSE delta in [-1, 1] (x, y, z, roll, pitch, yaw) + gripper
                 (-1 open, +1 close).
@@ -306,10 +319,11 @@ class RobosuiteEnv:
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         env, sim = self.env, self.env.sim
         env.timestep += 1
-        for substep in range(self._n_substeps()):
-            sim.forward()
-            env._pre_action(action, substep == 0)
-            sim.step()
+        if not (self.fast_step and self._fast_stepper.substeps(env, action)):
+            for substep in range(self._n_substeps()):
+                sim.forward()
+                env._pre_action(action, substep == 0)
+                sim.step()
         env.cur_time += env.control_timestep
         env._post_action(action)
         return self.observation()
@@ -551,6 +565,8 @@ class RobosuiteEnv:
 
     def close(self) -> None:
         """Release the simulator."""
+        if getattr(self, "_fast_stepper", None) is not None:
+            self._fast_stepper.clear()
         if getattr(self, "env", None) is not None:
             self.env.close()
             self.env = None

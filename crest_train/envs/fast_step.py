@@ -1,0 +1,292 @@
+"""A control step of robosuite 1.4 without its redundant work, bitwise equal to the stock loop.
+
+The stock substep (``RobosuiteEnv.step(..., fast_step=False)``, robosuite's own loop minus the
+observable bookkeeping) is ``sim.forward(); env._pre_action(action, policy_step); sim.step()``,
+and the controller's ``update()`` runs one more ``sim.forward()`` whenever it re-reads the
+kinematics (every substep but the first after a reset). ``mj_step`` then runs the full forward
+pass again with the new ``ctrl`` before integrating: three forward passes per substep.
+
+``FastStepper`` runs each substep as MuJoCo's split step instead::
+
+    substep 0 (policy step): mj_forward           (the stock forward: full pass, old ctrl)
+    substeps 1..n-1:         mj_step1             (position + velocity stages only)
+    controller kinematics re-read without a forward (``Controller.update`` minus its forward)
+    controller, gripper, ctrl                     (substep 0: robosuite's ``_pre_action``)
+    mj_step2                                      (acceleration stage with the new ctrl, integrate)
+
+Why this is bitwise the stock result:
+
+- ``mj_forward`` is a pure function of the state (time, qpos, qvel, act, ctrl, applied forces,
+  the warm-start ``qacc_warmstart``, which only the integrator writes), so the controller's
+  second forward on an unchanged state recomputes the same numbers; ``mj_step``'s own forward
+  recomputes the position and velocity stages from the same state again, and ``mj_step1`` +
+  ``mj_step2`` is exactly ``mj_step`` split at the point where ``ctrl`` is read (same checks,
+  same stages, same Euler / implicit integration; RK4 is not split, so such models step stock).
+- Between the forward and ``mj_step``, robosuite reads only position- and velocity-stage
+  outputs on substeps 1..n-1 (site pose, site Jacobians, mass matrix, ``qfrc_bias``, qpos, qvel;
+  the gripper reads nothing from mjData). The acceleration-stage outputs (force/torque sensors)
+  are read only on the policy step, by the robot's ``recent_*`` buffers: that substep keeps
+  the full ``mj_forward`` and robosuite's own ``_pre_action``.
+- On substeps 1..n-1 the controller, the torque clip and the gripper run as a transcription
+  of ``SingleArm.control`` (policy_step False), ``OperationalSpaceController.run_controller``
+  and ``Manipulator.grip_action`` with the same numpy / numba calls on the same arrays (same
+  memory layouts), minus the per-call name lookups, property chains and asserts; model-derived
+  constants (site id, torque limits, gripper ctrl bias / weight) are cached per compiled model.
+- ``mj_step1`` resets the data on a bad qpos / qvel before the controller runs, where
+  ``mj_step`` would reset after it: a substep that starts from a state MuJoCo would reject
+  (NaN or beyond ``mjMAXVAL``) runs the stock way.
+
+``supported`` tells whether an env fits the transcription (one single-arm robot with robosuite's
+OSC without interpolators, robosuite's ``Controller.update`` / ``SingleArm.control`` /
+``RobotEnv._pre_action``, no MuJoCo control callback, no RK4); otherwise ``RobosuiteEnv`` steps
+stock. The per-control-step work (``_post_action``, the observation) is unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_MJ_MAXVAL_SQ = 1e20
+"""``mjMAXVAL`` (1e10) squared (``mj_checkPos`` / ``mj_checkVel`` reset beyond mjMAXVAL, on NaN)."""
+
+
+def _maybe_bad(values: np.ndarray) -> bool:
+    """True when MuJoCo's ``mju_isBad`` might hold for an entry (NaN, inf or |x| > 1e10).
+
+    Conservative: ``x @ x`` is NaN / inf / > 1e20 whenever one entry is bad; a false alarm only
+    sends the substep down the stock path.
+    """
+    return not values.dot(values) <= _MJ_MAXVAL_SQ
+
+
+def supported(env) -> bool:
+    """Whether the robosuite env ``env`` fits the fast step (see the module docstring)."""
+    import mujoco
+    from robosuite.controllers.base_controller import Controller
+    from robosuite.controllers.osc import OperationalSpaceController
+    from robosuite.environments.robot_env import RobotEnv
+    from robosuite.robots.single_arm import SingleArm
+
+    if not isinstance(env, RobotEnv) or len(env.robots) != 1:
+        return False
+    robot = env.robots[0]
+    controller = robot.controller
+    return (
+        type(env)._pre_action is RobotEnv._pre_action
+        and isinstance(robot, SingleArm)
+        and type(robot).control is SingleArm.control
+        and type(controller) is OperationalSpaceController
+        and type(controller).update is Controller.update
+        and controller.interpolator_pos is None
+        and controller.interpolator_ori is None
+        and robot.has_gripper
+        and mujoco.get_mjcb_control() is None
+        and env.sim.model._model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+    )
+
+
+class _ModelCache:
+    """Constants of one compiled model / robot / controller, read as robosuite reads them."""
+
+    def __init__(self, env):
+        import mujoco
+        from numpy._core import umath
+        from robosuite.models.grippers.panda_gripper import PandaGripper
+        from robosuite.utils import control_utils
+
+        sim = env.sim
+        robot = env.robots[0]
+        controller = robot.controller
+        gripper = robot.gripper
+        # identity keys (strong references: ids are never reused while held)
+        self.sim, self.model, self.data = sim, sim.model, sim.data
+        self.robot, self.controller, self.gripper = robot, controller, gripper
+        self.supported = supported(env)
+        self.m, self.d = sim.model._model, sim.data._data
+        self.nv = sim.model.nv
+        # mjData views (valid for the data's lifetime; the buffers are never reallocated)
+        d = self.d
+        self.qpos, self.qvel, self.ctrl = d.qpos, d.qvel, d.ctrl
+        self.qfrc_bias, self.qM = d.qfrc_bias, d.qM
+        self.site_xpos, self.site_xmat = d.site_xpos, d.site_xmat
+        # Controller.update: the grip site and robosuite's index lists as index arrays
+        self.site_id = sim.model.site_name2id(controller.eef_name)
+        self.qpos_index = np.asarray(controller.qpos_index, dtype=np.intp)
+        self.qvel_index = np.asarray(controller.qvel_index, dtype=np.intp)
+        # SingleArm.control: torque clip limits (Robot.torque_limits)
+        self.torque_low, self.torque_high = robot.torque_limits
+        self.arm_actuators = np.asarray(robot._ref_joint_actuator_indexes, dtype=np.intp)
+        self.control_dim = controller.control_dim
+        # Manipulator.grip_action; PandaGripper.format_action is inlined (others are called)
+        self.grip_actuators = np.asarray(
+            [sim.model.actuator_name2id(a) for a in gripper.actuators], dtype=np.intp
+        )
+        ctrl_range = sim.model.actuator_ctrlrange[self.grip_actuators]
+        self.grip_bias = 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0])
+        self.grip_weight = 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
+        self.panda_gripper = type(gripper) is PandaGripper
+        self.n_substeps = int(env.control_timestep / env.model_timestep)
+        # functions
+        self.mj_forward, self.mj_step1, self.mj_step2 = (
+            mujoco.mj_forward,
+            mujoco.mj_step1,
+            mujoco.mj_step2,
+        )
+        self.mj_jacSite, self.mj_fullM = mujoco.mj_jacSite, mujoco.mj_fullM
+        self.get_mjcb_control = mujoco.get_mjcb_control
+        self.rk4 = mujoco.mjtIntegrator.mjINT_RK4
+        self.clip = umath.clip  # what np.clip(float array, lo, hi) dispatches to
+        self.orientation_error = control_utils.orientation_error
+        self.opspace_matrices = control_utils.opspace_matrices
+        self.nullspace_torques = control_utils.nullspace_torques
+
+    def valid_for(self, env) -> bool:
+        sim = env.sim
+        robot = env.robots[0]
+        return (
+            sim is self.sim
+            and sim.model is self.model
+            and sim.data is self.data
+            and sim.data._data is self.d
+            and robot is self.robot
+            and robot.controller is self.controller
+            and robot.gripper is self.gripper
+        )
+
+    def update_controller(self, c) -> None:
+        """``Controller.update(force=True)`` minus its ``sim.forward()`` (the caller ran one).
+
+        The same values in the same memory layouts as robosuite's (the site Jacobians are
+        computed once instead of twice: ``mj_jacSite`` is deterministic; the ``np.array``
+        copies of fresh arrays are dropped; index lists are index arrays).
+        """
+        nv, site_id = self.nv, self.site_id
+        qvel, qvel_index = self.qvel, self.qvel_index
+        c.ee_pos = np.array(self.site_xpos[site_id])
+        c.ee_ori_mat = np.array(self.site_xmat[site_id].reshape([3, 3]))
+        jacp = np.zeros((3, nv))
+        jacr = np.zeros((3, nv))
+        self.mj_jacSite(self.m, self.d, jacp, jacr, site_id)
+        c.ee_pos_vel = np.dot(jacp, qvel)
+        c.ee_ori_vel = np.dot(jacr, qvel)
+        c.joint_pos = self.qpos[self.qpos_index]
+        c.joint_vel = qvel[qvel_index]
+        c.J_pos = jacp[:, qvel_index]
+        c.J_ori = jacr[:, qvel_index]
+        c.J_full = np.concatenate((c.J_pos, c.J_ori))  # vstack of 2-D arrays: same layout
+        mass_matrix = np.empty((nv, nv))
+        self.mj_fullM(self.m, mass_matrix, self.qM)
+        c.mass_matrix = mass_matrix[qvel_index, :][:, qvel_index]
+        c.new_update = False
+
+
+class FastStepper:
+    """Runs the substep loop of one robosuite env the fast way (module docstring)."""
+
+    def __init__(self):
+        self._cache: _ModelCache | None = None
+
+    def clear(self) -> None:
+        """Drop the cached model constants (and the references to the sim they hold)."""
+        self._cache = None
+
+    def substeps(self, env, action: np.ndarray) -> bool:
+        """Run all substeps of one control step; False (nothing run) if ``env`` is unsupported.
+
+        ``env.timestep``, ``cur_time`` and ``_post_action`` stay the caller's.
+
+        Args:
+            env: the robosuite env.
+            action: (action_dim,) float64 action.
+        """
+        k = self._cache
+        if k is None or not k.valid_for(env):
+            k = self._cache = _ModelCache(env)
+        m, d = k.m, k.d
+        if not k.supported or k.get_mjcb_control() is not None or m.opt.integrator == k.rk4:
+            return False
+        sim, robot, c, gripper = k.sim, k.robot, k.controller, k.gripper
+        qpos, qvel, ctrl = k.qpos, k.qvel, k.ctrl
+        mj_step1, mj_step2 = k.mj_step1, k.mj_step2
+
+        # policy substep: the stock forward (its force-torque sensors feed the recent_* buffers)
+        # and robosuite's own _pre_action (goal, buffers); only the controller's forward goes
+        if _maybe_bad(qpos) or _maybe_bad(qvel):
+            sim.forward()
+            env._pre_action(action, True)
+            sim.step()
+        else:
+            k.mj_forward(m, d)
+            if c.new_update:
+                k.update_controller(c)
+            env._pre_action(action, True)
+            mj_step2(m, d)
+
+        # constant over the remaining substeps (set_goal runs on the policy substep only)
+        desired_pos = np.array(c.goal_pos)
+        desired_ori = np.array(c.goal_ori)
+        kp, kd = c.kp, c.kd
+        kp_pos, kd_pos = np.array(kp[0:3]), kd[0:3]
+        kp_ori, kd_ori = np.array(kp[3:6]), kd[3:6]
+        uncoupling, initial_joint = c.uncoupling, c.initial_joint
+        qvel_index = k.qvel_index
+        qfrc_bias = k.qfrc_bias
+        clip = k.clip
+        orientation_error = k.orientation_error
+        opspace_matrices = k.opspace_matrices
+        nullspace_torques = k.nullspace_torques
+        torque_low, torque_high = k.torque_low, k.torque_high
+        arm_actuators, grip_actuators = k.arm_actuators, k.grip_actuators
+        grip_bias, grip_weight = k.grip_bias, k.grip_weight
+        gripper_action = action[k.control_dim :]
+        # PandaGripper.format_action: clip(current + [-1, 1] * speed * sign(action), -1, 1)
+        panda_gripper = k.panda_gripper
+        if panda_gripper:
+            grip_increment = np.array([-1.0, 1.0]) * gripper.speed * np.sign(gripper_action)
+
+        for _ in range(1, k.n_substeps):
+            if _maybe_bad(qpos) or _maybe_bad(qvel):
+                sim.forward()
+                env._pre_action(action, False)
+                sim.step()
+                continue
+            mj_step1(m, d)
+            if c.new_update:
+                k.update_controller(c)
+
+            # OperationalSpaceController.run_controller (fixed goal, no interpolators)
+            ee_ori_mat = c.ee_ori_mat
+            ori_error = orientation_error(desired_ori, ee_ori_mat)
+            position_error = desired_pos - c.ee_pos
+            desired_force = np.multiply(position_error, kp_pos) + np.multiply(-c.ee_pos_vel, kd_pos)
+            desired_torque = np.multiply(ori_error, kp_ori) + np.multiply(-c.ee_ori_vel, kd_ori)
+            mass_matrix, J_full = c.mass_matrix, c.J_full
+            lambda_full, lambda_pos, lambda_ori, nullspace_matrix = opspace_matrices(
+                mass_matrix, J_full, c.J_pos, c.J_ori
+            )
+            if uncoupling:
+                decoupled_wrench = np.concatenate(
+                    [np.dot(lambda_pos, desired_force), np.dot(lambda_ori, desired_torque)]
+                )
+            else:
+                decoupled_wrench = np.dot(
+                    lambda_full, np.concatenate([desired_force, desired_torque])
+                )
+            torques = np.dot(J_full.T, decoupled_wrench) + qfrc_bias[qvel_index]
+            torques += nullspace_torques(
+                mass_matrix, nullspace_matrix, initial_joint, c.joint_pos, c.joint_vel
+            )
+            c.torques = torques
+            c.new_update = True
+
+            # SingleArm.control (policy_step False): torque clip, gripper, ctrl
+            robot.torques = clip(torques, torque_low, torque_high)
+            if panda_gripper:
+                gripper.current_action = clip(gripper.current_action + grip_increment, -1.0, 1.0)
+                gripper_action_actual = gripper.current_action
+            else:
+                gripper_action_actual = gripper.format_action(gripper_action)
+            ctrl[grip_actuators] = grip_bias + grip_weight * gripper_action_actual
+            ctrl[arm_actuators] = robot.torques
+            mj_step2(m, d)
+        return True
