@@ -49,12 +49,14 @@ def code_version() -> str:
 def config_hash(cfg: Config) -> str:
     """12 hex digits of the resolved config (JSON, sorted keys).
 
-    Fields that cannot change a row (progress bars, wandb logging, where rollouts step, and
+    Fields that cannot change a row (progress bars, wandb logging, where and how rollouts
+    step (executor, ``task.fast_step``: bitwise the stock result), and
     the list of arms: it decides which chains run, each chain's rows depend on ``algo``'s
     shared fields and the arm's name, which rows carry as their stage) are left out, so
     adding an arm to a finished comparison keeps the identity of the rows already written.
     """
     fields = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "wandb", "arms")}
+    fields["task"] = {k: v for k, v in fields["task"].items() if k != "fast_step"}
     fields["audit"] = {
         k: v
         for k, v in fields["audit"].items()
@@ -63,11 +65,11 @@ def config_hash(cfg: Config) -> str:
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def make_task_env(task: str, horizon: int):
+def make_task_env(task: str, horizon: int, fast_step: bool = True):
     """A fresh env of the task (module-level so it pickles for worker processes)."""
     from crest_train.envs import make_env
 
-    env = make_env(task)
+    env = make_env(task, **({} if fast_step else {"fast_step": False}))
     if horizon:
         env.horizon = horizon
     return env
@@ -271,7 +273,7 @@ class Runner:
             t: TaskRun(
                 t,
                 self.run_dir if len(names) == 1 else self.run_dir / "tasks" / t,
-                functools.partial(make_task_env, t, cfg.task.horizon),
+                functools.partial(make_task_env, t, cfg.task.horizon, cfg.task.fast_step),
             )
             for t in names
         }

@@ -35,6 +35,10 @@ class TaskConfig:
 
     name: str = "lift"
     horizon: int = 0
+    fast_step: bool = True
+    """Step robosuite through ``envs.fast_step`` (MuJoCo's split step around the controller,
+    no redundant forward passes): bitwise the stock result in about half the time. False runs
+    robosuite's own substep loop (the stock path)."""
 
     def __post_init__(self) -> None:
         from crest_train.envs import known_tasks

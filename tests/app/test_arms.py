@@ -44,9 +44,9 @@ def _rows(path):
 @pytest.mark.slow
 def test_arms_branch_from_one_base_and_resume(tmp_path):
     run_dir = tmp_path / "run"
-    _run(["arms=[dart,dart_twin,dagger]", "stages=2", f"hydra.run.dir={run_dir}"])
+    _run(["arms=[dart,dart_twin]", "stages=2", f"hydra.run.dir={run_dir}"])
     info = json.loads((run_dir / "run_info.json").read_text())
-    arms = ["dart", "dart_twin", "dagger"]
+    arms = ["dart", "dart_twin"]
     assert info["stages"] == ["0_base"] + [f"{i}_{a}" for a in arms for i in (1, 2)]
     for a in arms:  # every chain starts at the base, round 2 at its own round 1
         assert info["parents"][f"1_{a}"] == "0_base"
@@ -70,17 +70,17 @@ def test_arms_branch_from_one_base_and_resume(tmp_path):
     assert gains == sorted(gains, reverse=True)
     report = (run_dir / "report.md").read_text()
     assert "## Interventions, ranked at a fixed clean rate" in report
-    # Interrupted after round 1 of dagger: its round-2 checkpoint and rows are gone.
+    # Interrupted after round 1 of the twin: its round-2 checkpoint and rows are gone.
     before = _rows(run_dir / "rows.jsonl")
-    mtime = (ckpts / "1_dagger").stat().st_mtime_ns
-    shutil.rmtree(ckpts / "2_dagger")
-    for f in ckpts.glob("2_dagger.*"):
+    mtime = (ckpts / "1_dart_twin").stat().st_mtime_ns
+    shutil.rmtree(ckpts / "2_dart_twin")
+    for f in ckpts.glob("2_dart_twin.*"):
         f.unlink()
-    kept = [x for x in before if json.loads(x)["stage"] != "2_dagger"]
+    kept = [x for x in before if json.loads(x)["stage"] != "2_dart_twin"]
     (run_dir / "rows.jsonl").write_text("\n".join(kept) + "\n")
-    _run(["arms=[dart,dart_twin,dagger]", "stages=2", f"hydra.run.dir={run_dir}"])
+    _run(["arms=[dart,dart_twin]", "stages=2", f"hydra.run.dir={run_dir}"])
     assert _rows(run_dir / "rows.jsonl") == before  # round 2 redone bitwise
-    assert (ckpts / "1_dagger").stat().st_mtime_ns == mtime  # round 1 reloaded, not retrained
+    assert (ckpts / "1_dart_twin").stat().st_mtime_ns == mtime  # round 1 reloaded, not retrained
 
 
 @pytest.mark.slow

@@ -175,3 +175,14 @@ def test_make_env_pool_names():
     pool.close()
     with pytest.raises(ValueError, match="unknown executor 'dask'; known: serial, process, ray"):
         make_env_pool("dask", _FakeEnv, 2)
+
+
+def test_stock_stepping_gives_the_fast_rows(setup, serial_rows):
+    """``task.fast_step=false`` (robosuite's own substep loop) writes the default's rows."""
+    from crest_train.app import make_task_env
+
+    envs, policy, jobs = setup
+    assert envs[0].fast_step  # the default
+    stock = [make_task_env("lift", 0, fast_step=False) for _ in range(N_ENVS)]
+    assert not stock[0].fast_step
+    assert _same(list(run_jobs(stock, policy, jobs, progress=False)), serial_rows)
