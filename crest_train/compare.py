@@ -59,14 +59,22 @@ def merge_runs(runs: list[Path]) -> tuple[list[dict], dict]:
     return [r for r, _ in rows.values()], info
 
 
-def collect(paths: list[Path], out: Path) -> dict:
-    """Merge the runs under ``paths`` into ``out`` (rows, run_info, report); returns metrics."""
+def collect(paths: list[Path], out: Path, clean_tol: float | None = None) -> dict:
+    """Merge the runs under ``paths`` into ``out`` (rows, run_info, report); returns metrics.
+
+    ``clean_tol`` (a fraction) replaces the runs' fixed-clean-rate tolerance in the merged
+    report (e.g. to read a ranking at the sampling noise of R_0); None keeps the runs' own.
+    """
     from crest_train.audit.report import build_report
 
     runs = find_runs(paths)
     if not runs:
         raise FileNotFoundError(f"no run directories (rows.jsonl + run_info.json) in {paths}")
     rows, info = merge_runs(runs)
+    if clean_tol is not None:
+        if not 0 <= clean_tol <= 1:
+            raise ValueError(f"--clean-tol is a fraction in [0, 1], got {clean_tol}")
+        info["audit"] = {**info.get("audit", {}), "clean_tol": clean_tol}
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "rows.jsonl.partial"
     tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
@@ -97,10 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m crest_train.compare", description=__doc__)
     p.add_argument("paths", type=Path, nargs="+", help="run dirs or a multirun sweep dir")
     p.add_argument("--out", type=Path, help="output dir (default: <first path>/compare)")
+    p.add_argument(
+        "--clean-tol", type=float, help="fixed-clean-rate tolerance, a fraction (default: runs')"
+    )
     args = p.parse_args(argv)
     out = args.out or args.paths[0] / "compare"
     try:
-        collect(args.paths, out)
+        collect(args.paths, out, args.clean_tol)
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2

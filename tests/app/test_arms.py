@@ -101,3 +101,16 @@ def test_multirun_collects_the_runs(tmp_path):
         if r["stage"] == "0_base"
     ]
     assert len(base) == len(one)  # the shared base rows once, not twice
+
+
+def test_compare_cli_errors_are_one_line(tmp_path, capsys):
+    from crest_train.compare import main
+
+    assert main([str(tmp_path)]) == 2
+    assert "no run directories" in capsys.readouterr().err
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "rows.jsonl").write_text("")
+    (run / "run_info.json").write_text("{}")
+    assert main([str(run), "--clean-tol", "5"]) == 2
+    assert "--clean-tol is a fraction" in capsys.readouterr().err
