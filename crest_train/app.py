@@ -111,9 +111,9 @@ def prepare_demos(cfg: Config, task: str, make_env, task_dir: Path, progress: bo
     """The task's demos (a user file, or scripted ones in ``task_dir``), split train / audit.
 
     Raises:
-        InputError: the file is missing, unreadable or not robomimic, records another task or
-            an unsupported env, holds fewer demos than ``n_train + n_audit``, an empty demo or
-            actions of the wrong dimension.
+        InputError: the file is missing, unreadable or neither robomimic nor LIBERO format,
+            records another task or an unsupported env, holds fewer demos than
+            ``n_train + n_audit``, an empty demo or actions of the wrong dimension.
     """
     d = cfg.demos
     n = d.n_train + d.n_audit
@@ -123,7 +123,11 @@ def prepare_demos(cfg: Config, task: str, make_env, task_dir: Path, progress: bo
         path = task_dir / "demos.hdf5"
         if not path.exists():
             _generate_into(cfg, task, make_env, path, progress)
-    demos = read_checked_demos(path, task, make_env().action_dim)
+    env = make_env()
+    try:
+        demos = read_checked_demos(path, task, env.action_dim, env)
+    finally:
+        env.close()
     if len(demos) < n or (not d.path and len(demos) != n):
         raise InputError(
             f"{path}: has {len(demos)} demos, config asks for demos.n_train + demos.n_audit = {n}"
@@ -131,20 +135,36 @@ def prepare_demos(cfg: Config, task: str, make_env, task_dir: Path, progress: bo
     return demos[: d.n_train], demos[d.n_train : n]
 
 
-def read_checked_demos(path: Path, task: str, action_dim: int) -> list:
-    """All demos of a robomimic file, checked against the task; one-line errors naming it."""
+def read_checked_demos(path: Path, task: str, action_dim: int, env=None) -> list:
+    """All demos of a demo file, checked against the task; one-line errors naming it.
+
+    A robomimic file (ours) is read as it is; a LIBERO-format file (LIBERO's datasets,
+    ``export_libero``'s) is replayed in ``env``, an env of the task, to get our observations
+    (``datasets.libero_hdf5``).
+    """
+    from crest_train.datasets.libero_hdf5 import is_libero_file, libero_file_task
     from crest_train.datasets.robomimic_hdf5 import read_demos, read_env_args
-    from crest_train.envs.tasks import spec_for_env_name
+    from crest_train.envs.tasks import task_for_env_args
+
+    def fail(exc: Exception) -> InputError:
+        msg = str(exc).splitlines()[0].strip("'\"")
+        return InputError(msg if str(path) in msg else f"{path}: {msg}")
 
     try:
-        env_args = read_env_args(path)
-        file_task = spec_for_env_name(env_args["env_name"]).name
-        demos = read_demos(path)
+        libero = is_libero_file(path)
+        file_task = libero_file_task(path) if libero else task_for_env_args(read_env_args(path))
+        demos = [] if libero else read_demos(path)
     except (OSError, KeyError, ValueError) as exc:
-        msg = str(exc).splitlines()[0].strip("'\"")
-        raise InputError(msg if str(path) in msg else f"{path}: {msg}") from None
+        raise fail(exc) from None
     if file_task != task:
         raise InputError(f"{path}: demos of task '{file_task}', but task.name is '{task}'")
+    if libero:
+        from crest_train.datasets.libero_hdf5 import read_libero_demos
+
+        try:
+            demos = read_libero_demos(path, env)
+        except (OSError, KeyError, ValueError) as exc:
+            raise fail(exc) from None
     for demo in demos:
         if demo.length == 0:
             raise InputError(f"{path}: data/{demo.name} is empty (no actions)")

@@ -29,8 +29,10 @@ def _check_name(group: str, name: str, known: list[str]) -> None:
 class TaskConfig:
     """The simulator task, or a task suite.
 
-    With a suite (``suite_default``) every task runs with its own demos and policy and the
-    report pools them. ``horizon`` 0 means each task's default (control steps).
+    With a suite (``suite_default``, ``libero_object``, ``libero_10``) every task runs with its
+    own demos and policy and the report pools them. A LIBERO task is named
+    ``libero_<suite>/<i>`` (``task.name=libero_object/3``). ``horizon`` 0 means each task's
+    default (control steps; LIBERO: OFT's per-suite limit, e.g. 280 for libero_object).
     """
 
     name: str = "lift"
@@ -42,9 +44,15 @@ class TaskConfig:
 
     def __post_init__(self) -> None:
         from crest_train.envs import known_tasks
+        from crest_train.envs.registry import resolve_task
         from crest_train.envs.tasks import known_suites
 
-        _check_name("task", self.name, known_tasks() + known_suites())
+        known = known_tasks() + known_suites()
+        _check(
+            self.name in known or resolve_task(self.name) is not None,  # LIBERO: lazily
+            "task",
+            f"unknown task '{self.name}'; known: {', '.join(known)}, libero_<suite>/<i>",
+        )
         _check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
 
     @property

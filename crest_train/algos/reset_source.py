@@ -25,6 +25,7 @@ import numpy as np
 from crest_train.audit.candidates import Candidate
 from crest_train.audit.perturbations import make_perturbation
 from crest_train.audit.seeds import stable_seed
+from crest_train.audit.stats import row_task
 from crest_train.envs.base import SimEnv
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +271,7 @@ def fragility_from_rows(rows: Sequence[dict], stage: str, sigma_min: float = 1e-
             continue
         if r.get("status", "ok") != "ok" or not float(r["sigma"]) > sigma_min:
             continue
-        task = r.get("task") or str(r["state_id"]).split("/", 1)[0]
+        task = row_task(r)
         n_fail = acc.setdefault(fragility_key(task, float(r["phase"])), [0, 0])
         n_fail[0] += not bool(r["success"])
         n_fail[1] += 1

@@ -16,6 +16,7 @@ from crest_train.audit.stats import (
     recovery_radius,
     row_task,
     small_disturbance_auc,
+    state_task,
     task_clustered_paired_diff,
     wilson_interval,
 )
@@ -239,7 +240,7 @@ def auc_gain_ci(base: Sequence[dict], stage: Sequence[dict], upper: float, seed:
         return {"estimate": float("nan"), "low": float("nan"), "high": float("nan"), "n": 0}
     res = paired_bootstrap_diff([a[s] for s in common], [b[s] for s in common], seed=seed)
     res["unpaired"] = len(set(a) ^ set(b))
-    tasks = [s.split("/", 1)[0] for s in common]
+    tasks = [state_task(s) for s in common]
     if len(set(tasks)) > 1:
         res["task_clustered"] = task_clustered_paired_diff(
             [a[s] for s in common], [b[s] for s in common], tasks, states=common, seed=seed
@@ -262,7 +263,7 @@ def per_task_stages(rows: Sequence[dict], stages: Sequence[str], upper: float) -
             official = [
                 r for r in mine if r["kind"] == "official_start" and float(r["sigma"]) == 0.0
             ]
-            ta = [v for sid, v in aucs.items() if sid.split("/", 1)[0] == task]
+            ta = [v for sid, v in aucs.items() if state_task(sid) == task]
             out[task][s] = {
                 "official_start": _rate(official) if official else None,
                 "r0": _rate(crest) if crest else None,

@@ -45,10 +45,11 @@ def find_sources(source: Path) -> list[tuple[str | None, Path]]:
         return [(None, source)]
     if (source / "demos.hdf5").is_file():
         return [(None, source / "demos.hdf5")]
-    tasks = sorted(p for p in (source / "tasks").glob("*/demos.hdf5") if p.is_file())
+    root = source / "tasks"
+    tasks = sorted(p for p in root.glob("**/demos.hdf5") if p.is_file())  # LIBERO: <suite>/<i>
     if not tasks:
         raise ExportError(f"{source}: run directory has no demos.hdf5 nor tasks/<task>/demos.hdf5")
-    return [(p.parent.name, p) for p in tasks]
+    return [(p.parent.relative_to(root).as_posix(), p) for p in tasks]
 
 
 def _instruction_for(path: Path, given: str | None) -> str:
@@ -60,7 +61,9 @@ def _instruction_for(path: Path, given: str | None) -> str:
     demos = path if path.suffix != ".npz" else path.parent.parent / "demos.hdf5"
     if not demos.is_file():
         raise ExportError(f"{path}: cannot infer the task; pass --task-description")
-    return default_instruction(str(read_env_args(demos).get("env_name", "")))
+    env_args = read_env_args(demos)
+    language = (env_args.get("libero") or {}).get("language")  # a LIBERO task's own
+    return language or default_instruction(str(env_args.get("env_name", "")))
 
 
 def export_one(path: Path, fmt: str, out: Path, args: argparse.Namespace) -> Path:

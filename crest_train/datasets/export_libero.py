@@ -68,22 +68,24 @@ def libero_file_name(instruction: str) -> str:
 
 
 def default_problem_info(env_args: dict, language_instruction: str | None = None) -> dict:
-    """LIBERO ``problem_info`` for a robosuite env: problem name = env name, domain robosuite."""
+    """LIBERO ``problem_info`` of the demos' env (domain ``robosuite``).
+
+    A LIBERO task's own problem name and language (``env_args["libero"]``); for a robosuite
+    env the problem name is the env name.
+    """
     from crest_train.datasets.export_lerobot import default_instruction
 
-    name = str(env_args.get("env_name", ""))
-    return {
-        "problem_name": name,
-        "domain_name": "robosuite",
-        "language_instruction": language_instruction or default_instruction(name),
-    }
+    libero = env_args.get("libero") or {}
+    name = str(libero.get("problem_name") or env_args.get("env_name", ""))
+    language = language_instruction or libero.get("language") or default_instruction(name)
+    return {"problem_name": name, "domain_name": "robosuite", "language_instruction": language}
 
 
 def arm_qpos_indices_for(env_args: dict) -> np.ndarray:
     """Indices into ``qpos`` of the 7 arm joints, read from an env built from ``env_args``."""
-    from crest_train.envs.robosuite_env import RobosuiteEnv
+    from crest_train.envs.registry import env_from_env_args
 
-    env = RobosuiteEnv.from_env_args(env_args)
+    env = env_from_env_args(env_args)
     try:
         return np.asarray(env.arm_qpos_indices, dtype=np.int64)
     finally:
@@ -153,7 +155,8 @@ def export_libero(
         path: file to create; must not exist.
         env_args: robomimic ``env_args`` of the demos' env (``read_env_args``).
         problem_info: LIBERO ``problem_info``; default ``default_problem_info``.
-        bddl_file_name: the task's BDDL file, written only when given.
+        bddl_file_name: the task's BDDL file, written when given or recorded in
+            ``env_args["env_kwargs"]`` (LIBERO tasks).
         language_instruction: instruction for the default ``problem_info``.
         arm_qpos_indices: qpos indices of the 7 arm joints; default read from an env built
             from ``env_args``.
@@ -177,6 +180,8 @@ def export_libero(
         raise ValueError(f"image_convention must be one of {IMAGE_CONVENTIONS}")
     if problem_info is None:
         problem_info = default_problem_info(env_args, language_instruction)
+    if bddl_file_name is None:  # our LIBERO demos record it; robosuite tasks have none
+        bddl_file_name = (env_args.get("env_kwargs") or {}).get("bddl_file_name")
     if arm_qpos_indices is None:
         arm_qpos_indices = arm_qpos_indices_for(env_args)
     idx = np.asarray(arm_qpos_indices)

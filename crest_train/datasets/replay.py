@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     import sys
 
     from crest_train.datasets.robomimic_hdf5 import demo_names, read_demo, read_env_args
-    from crest_train.envs.robosuite_env import RobosuiteEnv
+    from crest_train.envs.registry import env_from_env_args
 
     p = argparse.ArgumentParser(
         prog="python -m crest_train.datasets.replay",
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demos", nargs="*", help="demo names (default: all)")
     args = p.parse_args(argv)
     try:
-        env = RobosuiteEnv.from_env_args(read_env_args(args.file))
+        env = env_from_env_args(read_env_args(args.file))
         names = args.demos or demo_names(args.file)
         print("demo\tsteps\tmax_state_deviation\treplay_success\tsuccess_step")
         n_ok = 0

@@ -167,6 +167,32 @@ def bddl_path(suite_obj, task_id: int) -> str:
     return os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
 
 
+STANDARD_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+"""Suites ``task_for_bddl`` searches when a BDDL file's folder names none."""
+
+
+def task_for_bddl(bddl_file: str, task_order_index: int = 0) -> str:
+    """The task name (``libero_<suite>/<i>``) of a BDDL file, matched by its file name.
+
+    LIBERO's datasets record ``bddl_file_name`` as a path of the machine that wrote them; its
+    folder (``.../libero_10/<name>.bddl``) names the suite, else the standard suites are
+    searched in order.
+
+    Raises:
+        ValueError: no task of those suites has this BDDL file.
+    """
+    path = Path(str(bddl_file).replace("\\", "/"))
+    suites = _benchmark().get_benchmark_dict()
+    folder = path.parent.name
+    order = ([folder] if folder in suites else []) + [s for s in STANDARD_SUITES if s != folder]
+    for suite in order:
+        suite_obj = load_suite(suite, task_order_index)
+        for i in range(suite_obj.n_tasks):
+            if suite_obj.get_task(i).bddl_file == path.name:
+                return f"{suite}/{i}"
+    raise ValueError(f"no LIBERO task of {', '.join(order)} has BDDL file {path.name!r}")
+
+
 def load_init_states(suite_obj, task_id: int) -> np.ndarray:
     """The task's official initial states, float64 (n, 1 + nq + nv): (time, qpos, qvel) rows.
 
@@ -208,6 +234,8 @@ class LiberoEnv(RobosuiteEnv):
         settle_steps: steps of ``SETTLE_ACTION`` after an official start in ``reset``
             (OFT's 10).
         task_order_index: LIBERO's task order of the 10-task suites (0: the file order).
+        fast_step: accepted for ``RobosuiteEnv``'s signature (``task.fast_step``) and ignored:
+            LIBERO's ``_pre_action`` keeps the fast stepper off, ``step`` is robosuite's loop.
         **env_kwargs: extra ``ControlEnv`` / robosuite keyword arguments (renderer flags and
             ``ignore_done`` are forced).
 
@@ -225,8 +253,10 @@ class LiberoEnv(RobosuiteEnv):
         starts: str = "official",
         settle_steps: int = NUM_SETTLE_STEPS,
         task_order_index: int = 0,
+        fast_step: bool = False,
         **env_kwargs,
     ):
+        del fast_step  # accepted like RobosuiteEnv's; LIBERO always steps robosuite's own loop
         if starts not in ("official", "sampled"):
             raise ValueError(f"starts must be 'official' or 'sampled', got {starts!r}")
         self.suite, self.task_id = parse_task(task)
@@ -260,6 +290,7 @@ class LiberoEnv(RobosuiteEnv):
         self._xml_source: str | None = None
         self._reset_cache: OrderedDict[int, SimState] = OrderedDict()
         self.env = self._make_robosuite_env()
+        self.problem_name: str = str(self.env.parsed_problem.get("problem_name", ""))
         self.spec = self._make_spec()
         self.object_joints = self.spec.object_joints
         self.articulation_joints: tuple[str, ...] = self._articulation_joints()
@@ -362,10 +393,27 @@ class LiberoEnv(RobosuiteEnv):
         k = int(k)
         if not 0 <= k < self.n_init_states:
             raise ValueError(f"initial state {k} out of range 0..{self.n_init_states - 1}")
-        with _numpy_seed(k if seed is None else seed):
+        return self.start_from_state(self.init_states[k], k if seed is None else seed)
+
+    def start_from_state(self, flat: np.ndarray, seed: int | None = None) -> Observation:
+        """LIBERO's start from a recorded row: ``reset()``, then ``set_init_state(flat)``.
+
+        How LIBERO's and OpenVLA-OFT's dataset scripts replay a demo from its ``init_state``.
+
+        Args:
+            flat: ``[time, qpos (nq), qvel (nv)]``, float64, metres / radians.
+            seed: numpy seed of the reset (the fixtures' +-1 cm placement); None: the global
+                RNG as it stands.
+        """
+        flat = np.asarray(flat, dtype=np.float64)
+        if flat.shape != (len(self.flat_state()),):
+            raise ValueError(
+                f"state has {flat.shape} entries, the model's flat state {len(self.flat_state())}"
+            )
+        with _numpy_seed(seed):
             self._control_env.reset()  # retries LIBERO's RandomizationError
         self._xml_source = None
-        self._control_env.set_init_state(self.init_states[k])
+        self._control_env.set_init_state(flat)
         return self.observation()
 
     def reset(self, seed: int | None = None) -> Observation:
@@ -447,6 +495,7 @@ class LiberoEnv(RobosuiteEnv):
                 "task_name": self.libero_task.name,
                 "language": self.language,
                 "problem_folder": self.libero_task.problem_folder,
+                "problem_name": self.problem_name,
                 "bddl_file": self.libero_task.bddl_file,
             },
         }

@@ -116,3 +116,28 @@ def _libero_resolver(name: str) -> Callable[..., SimEnv] | None:
 
     factory.__name__ = f"make_{name}"
     return factory
+
+
+def env_from_env_args(env_args: dict, **overrides) -> SimEnv:
+    """Rebuild the env a robomimic ``env_args`` records (``tasks.task_for_env_args``).
+
+    Our files: ``RobosuiteEnv.from_env_args`` / ``LiberoEnv.from_env_args``; LIBERO's own
+    files (a ``bddl_file_name``, no ``libero`` key): ``LiberoEnv`` of the matched task with its
+    defaults (their recorded cameras and renderer flags are not ours).
+
+    Args:
+        env_args: robomimic env metadata (``read_env_args``).
+        **overrides: keyword arguments for the env (e.g. ``horizon``).
+    """
+    from crest_train.envs.tasks import task_for_env_args
+
+    task = task_for_env_args(env_args)
+    if _LIBERO_TASK.match(task) is None:
+        from crest_train.envs.robosuite_env import RobosuiteEnv
+
+        return RobosuiteEnv.from_env_args(env_args, **overrides)
+    from crest_train.envs.libero_env import LiberoEnv
+
+    if env_args.get("libero"):
+        return LiberoEnv.from_env_args(env_args, **overrides)
+    return LiberoEnv(task, **overrides)

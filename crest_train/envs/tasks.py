@@ -1,8 +1,9 @@
 """Per-task specs for the robosuite backend: everything task-specific lives here.
 
 Adding a task means adding one ``TaskSpec`` to ``TASK_SPECS`` (and its expert module under
-``envs/experts``); the registry, the gymnasium ids and the suites pick it up from here. This
-module does not import robosuite, so the registry can list tasks cheaply.
+``envs/experts``); the registry, the gymnasium ids and the suites pick it up from here. LIBERO
+tasks (``libero_<suite>/<i>``) have no ``TaskSpec`` here: ``LiberoEnv`` builds theirs from the
+BDDL file. This module does not import robosuite, so the registry can list tasks cheaply.
 """
 
 from __future__ import annotations
@@ -103,13 +104,41 @@ TASK_SPECS: dict[str, TaskSpec] = {
 
 SUITES: dict[str, tuple[str, ...]] = {
     "suite_default": ("lift", "stack", "pick_place_can", "door"),
+    "libero_object": tuple(f"libero_object/{i}" for i in range(10)),
+    "libero_10": ("libero_10/0", "libero_10/1", "libero_10/7"),
 }
-"""Named task suites: suite name -> task names (all in ``TASK_SPECS``)."""
+"""Named task suites: suite name -> task names (in ``TASK_SPECS`` or LIBERO task names).
+
+The LIBERO suites hold the tasks that have scripted experts (``envs.experts.LIBERO_EXPERTS``):
+all ten of ``libero_object`` and the three two-object basket tasks of ``libero_10`` (0: alphabet
+soup and tomato sauce, 1: cream cheese box and butter, 7: alphabet soup and cream cheese box).
+Their horizons are LIBERO's (OFT's) per-suite step limits (``libero_eval.TASK_MAX_STEPS``)."""
 
 
 def known_suites() -> list[str]:
     """Sorted names of the task suites."""
     return sorted(SUITES)
+
+
+def task_for_env_args(env_args: dict) -> str:
+    """The task name a robomimic ``env_args`` records.
+
+    Our LIBERO files carry ``env_args["libero"]["task"]``; LIBERO's own files (no such key, a
+    ``bddl_file_name`` in ``env_kwargs``) are matched to a task by their BDDL file
+    (``libero_env.task_for_bddl``, imports LIBERO); robosuite files by ``env_name``.
+
+    Raises:
+        ValueError: no known task matches.
+    """
+    libero = env_args.get("libero") or {}
+    if libero.get("task"):
+        return str(libero["task"])
+    bddl = (env_args.get("env_kwargs") or {}).get("bddl_file_name")
+    if bddl:
+        from crest_train.envs.libero_env import task_for_bddl
+
+        return task_for_bddl(str(bddl))
+    return spec_for_env_name(env_args["env_name"]).name
 
 
 def spec_for_env_name(env_name: str) -> TaskSpec:

@@ -4,9 +4,10 @@ import pytest
 
 import crest_train.envs  # noqa: F401  (registers the gymnasium ids)
 from crest_train.envs import make_env
-from crest_train.envs.experts import EXPERTS, make_expert
+from crest_train.envs.experts import EXPERTS, has_expert, make_expert
 from crest_train.envs.experts.measure import main, run_episode
 from crest_train.envs.gym_env import GYM_IDS
+from crest_train.envs.registry import TASKS, resolve_task
 from crest_train.envs.tasks import SUITES, TASK_SPECS, known_suites
 
 NEW_TASKS = ["stack", "pick_place_can", "door"]
@@ -21,10 +22,13 @@ def task_env(request):
 
 
 def test_suites_cover_registered_tasks():
-    assert known_suites() == ["suite_default"]
+    assert known_suites() == ["libero_10", "libero_object", "suite_default"]
     assert SUITES["suite_default"] == ("lift", "stack", "pick_place_can", "door")
+    assert set(SUITES["suite_default"]) <= set(TASK_SPECS) & set(EXPERTS)
+    assert SUITES["libero_object"] == tuple(f"libero_object/{i}" for i in range(10))
+    assert SUITES["libero_10"] == ("libero_10/0", "libero_10/1", "libero_10/7")
     for suite in SUITES.values():
-        assert set(suite) <= set(TASK_SPECS) and set(suite) <= set(EXPERTS)
+        assert all(has_expert(t) and (t in TASKS or resolve_task(t)) for t in suite)
     assert TASK_SPECS["door"].object_joints == ()
 
 

@@ -1,0 +1,6 @@
+# @package task
+# LIBERO task libero_object/4 alone (`task=libero_object/4`); needs the `libero` extra.
+defaults:
+  - /task/task_schema@_here_
+name: libero_object/4
+horizon: 0  # 0: OFT's step limit (280)
