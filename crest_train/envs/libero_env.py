@@ -244,6 +244,8 @@ class LiberoEnv(RobosuiteEnv):
         ImportError: LIBERO is not installed (``uv sync --extra libero``).
     """
 
+    reset_cache_size = _RESET_CACHE_SIZE
+
     def __init__(
         self,
         task: str = "libero_object/0",
@@ -423,9 +425,9 @@ class LiberoEnv(RobosuiteEnv):
         from numpy's global RNG) then ``settle_steps`` settle steps; ``"sampled"``: LIBERO's
         placement samplers under numpy seed ``seed``.
         """
-        if seed is not None and seed in self._reset_cache:
-            self._reset_cache.move_to_end(seed)
-            return self.restore(self._reset_cache[seed])
+        return self._cached_reset(seed, self._fresh_start)
+
+    def _fresh_start(self, seed: int | None) -> None:
         if self.starts == "official":
             k = int(np.random.randint(self.n_init_states)) if seed is None else seed
             self.reset_to_init_state(k % self.n_init_states)
@@ -435,12 +437,6 @@ class LiberoEnv(RobosuiteEnv):
             with _numpy_seed(seed):
                 self._control_env.reset()
             self._xml_source = None
-        obs = self.observation()
-        if seed is not None:
-            self._reset_cache[seed] = self.snapshot()
-            while len(self._reset_cache) > _RESET_CACHE_SIZE:
-                self._reset_cache.popitem(last=False)
-        return obs
 
     def step(self, action: np.ndarray) -> Observation:
         """One 20 Hz control step: robosuite's substep loop (LIBERO's ``_post_action``).

@@ -150,6 +150,9 @@ class RobosuiteEnv:
         ValueError: unknown task or camera, or a bad ``camera_size``.
     """
 
+    reset_cache_size = _RESET_CACHE_SIZE
+    """Seeded starts kept as snapshots (a repeated ``reset(seed)`` restores instead)."""
+
     action_dim = 7
 
     def __init__(
@@ -291,16 +294,23 @@ class RobosuiteEnv:
         Args:
             seed: RNG seed; ``None`` draws from numpy's global RNG as it stands.
         """
-        if seed is not None and seed in self._reset_cache:
-            self._reset_cache.move_to_end(seed)
-            return self.restore(self._reset_cache[seed])
+        return self._cached_reset(seed, self._fresh_reset)
+
+    def _fresh_reset(self, seed: int | None) -> None:
         with _numpy_seed(seed):
             self.env.reset()
         self._xml_source = None
+
+    def _cached_reset(self, seed: int | None, fresh) -> Observation:
+        """A seeded reset from the snapshot cache, else ``fresh(seed)`` (then cached)."""
+        if seed is not None and seed in self._reset_cache:
+            self._reset_cache.move_to_end(seed)
+            return self.restore(self._reset_cache[seed])
+        fresh(seed)
         obs = self.observation()
         if seed is not None:
             self._reset_cache[seed] = self.snapshot()
-            while len(self._reset_cache) > _RESET_CACHE_SIZE:
+            while len(self._reset_cache) > self.reset_cache_size:
                 self._reset_cache.popitem(last=False)
         return obs
 
