@@ -188,7 +188,20 @@ def verified_set(env, demos, phases, zero_steps, progress: bool = True, construc
 
 
 def official_starts(env, n: int, seed0: int):
-    """The task's own seeded starts (held-out seeds, disjoint from demo seeds)."""
+    """The task's own seeded starts (held-out seeds, disjoint from demo seeds).
+
+    LIBERO: seeds ``official_seed(0..49)`` are the official initial states (``audit.official_seed``
+    = ``OFFICIAL_SEED0``, the default), any other seed a sampled start.
+
+    Raises:
+        InputError: the seeds run past a LIBERO task's official initial states.
+    """
+    index = getattr(env, "official_index", None)
+    if index is not None and n and index(seed0) is not None and index(seed0 + n - 1) is None:
+        raise InputError(
+            f"audit.official_starts={n} from audit.official_seed={seed0}: {env.task} has "
+            f"{env.n_init_states} official initial states"
+        )
     out = []
     for i in range(n):
         env.reset(seed=seed0 + i)

@@ -19,10 +19,16 @@ controller, built at the robot's ``init_qpos``, whose goal, nullspace target and
 kinematics still describe that pose (``new_update`` is False), so the first step after the start
 pulls the arm toward it. OFT runs exactly this; here the reset is seeded with ``k`` so start
 ``k`` is reproducible (OFT draws the fixtures from one ``seed(0)`` stream across trials).
-``reset(seed)`` (``starts="official"``, the default) is start ``seed % n_init_states`` followed
-by ``settle_steps`` steps of OFT's settle action, cached as a snapshot: a rollout from
-``reset(k)`` is OFT's trial ``k`` (``envs.libero_eval``). ``starts="sampled"`` draws the start
-from the BDDL placement samplers instead (seeded like the built-in tasks).
+Seeds. ``reset(seed)`` is cached as a snapshot and ends with ``settle_steps`` steps of OFT's
+settle action. With ``starts="split"`` (the default) the 50 official initial states are held
+out at their own seeds: seed ``OFFICIAL_SEED0 + k`` (``official_seed(k)``, ``0 <= k < 50``) is
+official start ``k``, so a rollout from ``reset(official_seed(k))`` is OFT's trial ``k``
+(``envs.libero_eval``), and every other seed (the demo seeds ``0, 1, ...``) draws its start from
+the BDDL placement samplers, the distribution the official states were drawn from. Demos (and
+so the audited mid-task states and the BC data) therefore never start from an evaluation start.
+``OFFICIAL_SEED0`` is ``audit.official_seed``'s default, so the audit's official starts are the
+official initial states. ``starts="official"``: every seed is official start ``seed % 50``;
+``"sampled"``: every seed is a sampled start.
 
 Observations: ``observation.state`` is the built-ins' (eef pos, eef quat, gripper qpos: 9);
 ``observation.environment_state`` is robosuite's ``object-state`` (per movable object: pos,
@@ -65,6 +71,19 @@ DEFAULT_HORIZON = 520
 """Policy steps for suites without an OFT limit (``libero_100``, ...): libero_10's."""
 
 _RESET_CACHE_SIZE = 64
+
+OFFICIAL_SEED0 = 100_000
+"""``reset`` seed of official initial state 0 under ``starts="split"`` (``audit.official_seed``'s
+default): seeds ``OFFICIAL_SEED0 + k`` are official start ``k``, all others sampled starts."""
+
+STARTS = ("split", "official", "sampled")
+
+
+def official_seed(k: int) -> int:
+    """The ``reset`` seed of official initial state ``k`` under ``starts="split"``."""
+    return OFFICIAL_SEED0 + int(k)
+
+
 """Cached starts (>= the 50 official initial states of a task)."""
 
 _FORCED_KWARGS = {
@@ -229,10 +248,11 @@ class LiberoEnv(RobosuiteEnv):
             (``libero_eval.TASK_MAX_STEPS``), else ``DEFAULT_HORIZON``.
         cameras: as ``RobosuiteEnv`` (``agentview``, ``wrist``); empty (default): state only.
         camera_size: as ``RobosuiteEnv``.
-        starts: ``"official"``: ``reset(seed)`` is official initial state ``seed % n`` plus
-            ``settle_steps``; ``"sampled"``: the BDDL placement samplers, seeded.
-        settle_steps: steps of ``SETTLE_ACTION`` after an official start in ``reset``
-            (OFT's 10).
+        starts: ``"split"`` (default): ``reset(official_seed(k))`` is official initial state
+            ``k``, any other seed a start from the BDDL placement samplers under that numpy
+            seed; ``"official"``: every seed is official state ``seed % n``; ``"sampled"``:
+            every seed a sampled start.
+        settle_steps: steps of ``SETTLE_ACTION`` after every start in ``reset`` (OFT's 10).
         task_order_index: LIBERO's task order of the 10-task suites (0: the file order).
         fast_step: accepted for ``RobosuiteEnv``'s signature (``task.fast_step``) and ignored:
             LIBERO's ``_pre_action`` keeps the fast stepper off, ``step`` is robosuite's loop.
@@ -252,15 +272,15 @@ class LiberoEnv(RobosuiteEnv):
         horizon: int | None = None,
         cameras: Sequence[str] = (),
         camera_size: int | tuple[int, int] = (128, 128),
-        starts: str = "official",
+        starts: str = "split",
         settle_steps: int = NUM_SETTLE_STEPS,
         task_order_index: int = 0,
         fast_step: bool = False,
         **env_kwargs,
     ):
         del fast_step  # accepted like RobosuiteEnv's; LIBERO always steps robosuite's own loop
-        if starts not in ("official", "sampled"):
-            raise ValueError(f"starts must be 'official' or 'sampled', got {starts!r}")
+        if starts not in STARTS:
+            raise ValueError(f"starts must be one of {', '.join(STARTS)}; got {starts!r}")
         self.suite, self.task_id = parse_task(task)
         limit_blas_threads(1)
         suite_obj = load_suite(self.suite, task_order_index)
@@ -421,22 +441,35 @@ class LiberoEnv(RobosuiteEnv):
     def reset(self, seed: int | None = None) -> Observation:
         """Start an episode; repeated seeds restore a cached snapshot (bitwise, no recompile).
 
-        ``starts="official"``: official initial state ``seed % n_init_states`` (``None``: drawn
-        from numpy's global RNG) then ``settle_steps`` settle steps; ``"sampled"``: LIBERO's
-        placement samplers under numpy seed ``seed``.
+        ``starts="split"``: official initial state ``k`` for ``seed = official_seed(k)``, a
+        sampled start (BDDL placement samplers under numpy seed ``seed``; ``None``: the global
+        RNG) otherwise; ``"official"``: official state ``seed % n_init_states`` (``None``: one
+        drawn from the global RNG); ``"sampled"``: always sampled. Then ``settle_steps`` steps
+        of OFT's settle action.
         """
         return self._cached_reset(seed, self._fresh_start)
 
-    def _fresh_start(self, seed: int | None) -> None:
+    def official_index(self, seed: int | None) -> int | None:
+        """The official initial state ``reset(seed)`` starts from, or None for a sampled start."""
         if self.starts == "official":
-            k = int(np.random.randint(self.n_init_states)) if seed is None else seed
-            self.reset_to_init_state(k % self.n_init_states)
-            for _ in range(self.settle_steps):
-                self.step(SETTLE_ACTION)
+            return None if seed is None else int(seed) % self.n_init_states
+        if self.starts == "split" and seed is not None:
+            k = int(seed) - OFFICIAL_SEED0
+            return k if 0 <= k < self.n_init_states else None
+        return None
+
+    def _fresh_start(self, seed: int | None) -> None:
+        k = self.official_index(seed)
+        if self.starts == "official" and seed is None:
+            k = int(np.random.randint(self.n_init_states))
+        if k is not None:
+            self.reset_to_init_state(k)
         else:
             with _numpy_seed(seed):
-                self._control_env.reset()
+                self._control_env.reset()  # retries LIBERO's RandomizationError
             self._xml_source = None
+        for _ in range(self.settle_steps):
+            self.step(SETTLE_ACTION)
 
     def step(self, action: np.ndarray) -> Observation:
         """One 20 Hz control step: robosuite's substep loop (LIBERO's ``_post_action``).

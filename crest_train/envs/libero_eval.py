@@ -14,8 +14,9 @@ Trial ``k`` of a task uses official initial state ``k`` (OFT runs 50 trials per 
 states). Actions follow LIBERO's convention (OSC_POSE delta in [-1, 1], gripper -1 open / +1
 close); a policy trained on OFT's flipped gripper must invert it itself.
 
-``LiberoEnv.reset(k)`` is the state after steps 1-2 (``settle_steps=10``), so an audit rollout
-from ``reset(k)`` for ``horizon`` steps is trial ``k`` of this loop.
+``LiberoEnv.reset(official_seed(k))`` is the state after steps 1-2 (``settle_steps=10``), so an
+audit rollout from ``reset(official_seed(k))`` for ``horizon`` steps is trial ``k`` of this loop
+(the audit's official starts: ``audit.official_seed`` = ``OFFICIAL_SEED0``).
 """
 
 from __future__ import annotations

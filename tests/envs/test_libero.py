@@ -282,19 +282,39 @@ def test_snapshot_restore_is_bitwise_after_other_start(env):
 
 
 def test_reset_is_official_start_then_settle_and_cached(env):
+    from crest_train.envs.libero_env import official_seed
+
     k = 4
     env.reset_to_init_state(k)
     for _ in range(NUM_SETTLE_STEPS):
         env.step(SETTLE_ACTION)
     settled = env.snapshot().mujoco
     env._reset_cache.clear()
-    env.reset(k)
+    env.reset(official_seed(k))
     assert np.array_equal(env.snapshot().mujoco, settled)  # fresh
-    env.reset(0)
-    env.reset(k)
+    env.reset(official_seed(0))
+    env.reset(official_seed(k))
     assert np.array_equal(env.snapshot().mujoco, settled)  # from the cache
-    env.reset(k + env.n_init_states)
-    assert np.array_equal(env.snapshot().mujoco, settled)  # seeds wrap around the 50 states
+
+
+def test_demo_seeds_are_sampled_starts_held_apart_from_the_official_ones(env):
+    """Seeds other than official_seed(0..49) draw seeded starts from the placement samplers."""
+    from crest_train.envs.libero_env import official_seed
+
+    assert env.official_index(official_seed(4)) == 4
+    assert env.official_index(4) is None and env.official_index(official_seed(50)) is None
+    env._reset_cache.clear()
+    first = env.reset(0)[ENV_STATE_KEY]
+    xy = np.concatenate([env.qpos()[idx[:2]] for idx in env.object_qpos_indices.values()])
+    other = env.reset(1)[ENV_STATE_KEY]
+    env._reset_cache.clear()
+    again = env.reset(0)[ENV_STATE_KEY]
+    assert np.array_equal(first, again) and not np.array_equal(first, other)
+    nq = env.sim.model.nq
+    for row in env.init_states:  # object x, y of every official start (before settling)
+        qpos = row[1 : 1 + nq]
+        official = np.concatenate([qpos[idx[:2]] for idx in env.object_qpos_indices.values()])
+        assert np.abs(official - xy).max() > 1e-3
 
 
 def test_official_start_matches_libero_control_env(env):
@@ -334,7 +354,9 @@ def test_eval_trial_k_starts_at_reset_k(env):
 
     result = evaluate(env, policy, init_states=[6], max_steps=3)
     assert result.trials == (Trial(6, False, 3),)
-    start = env.reset(6)
+    from crest_train.envs.libero_env import official_seed
+
+    start = env.reset(official_seed(6))
     for key in (STATE_KEY, ENV_STATE_KEY):
         assert np.array_equal(seen[0][key], start[key])
 

@@ -132,8 +132,10 @@ def test_expert_grasps_again_after_a_drop():
 
     env = make_env("libero_object/0")
     try:
+        from crest_train.envs.libero_env import official_seed
+
         expert = make_expert("libero_object/0")
-        env.reset(0)
+        env.reset(official_seed(0))
         expert.reset()
         phases, dropped = [], False
         for _ in range(env.horizon):

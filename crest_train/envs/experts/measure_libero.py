@@ -1,7 +1,7 @@
 """Success of the LIBERO scripted experts from the official initial states.
 
 Run ``python -m crest_train.envs.experts.measure_libero --starts 20``: per task, episodes from
-``env.reset(k)`` (official initial state ``k`` plus OFT's 10 settle steps), ``k`` in
+``env.reset(official_seed(k))`` (official initial state ``k`` plus OFT's 10 settle steps), ``k`` in
 ``0..starts-1``, the task's default expert acting until the object(s) are released in place
 or the suite's OFT step limit (the env's horizon: 280 for libero_object, 520 for libero_10).
 Prints a markdown table per task:
@@ -12,6 +12,9 @@ Prints a markdown table per task:
   limit;
 * mean policy steps to the first LIBERO success and to the release (over the successes),
   and wall milliseconds per step (expert + sim).
+
+``--sampled``: the starts of demo seeds ``0..starts-1`` instead (BDDL placement samplers, the
+starts scripted demos are recorded from; ``LiberoEnv`` ``starts="split"``).
 
 Noise (``--noise``, default 0) is Gaussian, added to the six executed arm action dims, drawn
 from ``default_rng(10_000 + k)``.
@@ -47,9 +50,14 @@ class Episode:
     steps: int
 
 
-def run_episode(env, expert, k: int, noise: float = 0.0) -> Episode:
-    """One episode from ``env.reset(k)`` until released success or the env's horizon."""
-    env.reset(k)
+def run_episode(env, expert, k: int, noise: float = 0.0, sampled: bool = False) -> Episode:
+    """One episode from official start ``k`` until released success or the env's horizon.
+
+    ``sampled``: from the sampled start of demo seed ``k`` instead.
+    """
+    from crest_train.envs.libero_env import official_seed
+
+    env.reset(k if sampled else official_seed(k))
     expert.reset()
     rng = np.random.default_rng(10_000 + k)
     first = released = None
@@ -98,6 +106,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", nargs="+", default=list(BASKET_TASKS))
     parser.add_argument("--starts", type=int, default=20, help="official initial states 0..N-1")
     parser.add_argument("--noise", type=float, nargs="+", default=[0.0])
+    parser.add_argument(
+        "--sampled",
+        action="store_true",
+        help="sampled starts of demo seeds 0..N-1 (the demos' starts) instead of official ones",
+    )
     args = parser.parse_args(argv)
     rows = []
     t0 = time.perf_counter()
@@ -106,7 +119,7 @@ def main(argv: list[str] | None = None) -> None:
         expert = make_expert(task)
         for noise in args.noise:
             start = time.perf_counter()
-            eps = [run_episode(env, expert, k, noise) for k in range(args.starts)]
+            eps = [run_episode(env, expert, k, noise, args.sampled) for k in range(args.starts)]
             rows.append(row(task, eps, time.perf_counter() - start, noise))
             print(rows[-1], flush=True)
         env.close()
