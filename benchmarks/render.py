@@ -1,7 +1,10 @@
-"""Control-step cost of camera observations on lift, side by side in one run.
+"""Control-step cost of camera observations on a task, side by side in one run.
 
-    .venv/bin/python benchmarks/render.py [--steps 20] [--rounds 3] [--sizes 84 128 224]
-                                          [--record benchmarks/RESULTS.md]
+    .venv/bin/python benchmarks/render.py [--task lift] [--steps 20] [--rounds 3]
+                                          [--sizes 84 128 224] [--record benchmarks/RESULTS.md]
+
+``--task`` is any task name (``lift``, ``libero_object/0``: LIBERO's 128 / 256 px with
+``--sizes 128 256``, needs the ``libero`` extra).
 
 Configurations: no cameras, then agentview and agentview + wrist at each size (square images).
 All envs are built first and reset to the same seed, so they follow the same trajectory; the
@@ -25,7 +28,7 @@ import time
 
 import numpy as np
 
-from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.envs import make_env
 
 
 def _actions(n: int, seed: int = 0) -> np.ndarray:
@@ -58,6 +61,7 @@ def _configs(sizes: list[int]) -> list[tuple[str, tuple[str, ...], int | None]]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="lift", help="task name (lift, libero_object/0, ...)")
     parser.add_argument("--steps", type=int, default=20, help="timed steps per env per round")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
     parser.add_argument("--sizes", type=int, nargs="+", default=[84, 128, 224], help="pixels")
@@ -71,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     envs = []
     for _, cams, size in configs:
         kwargs = {"cameras": cams, "camera_size": size} if cams else {}
-        envs.append(RobosuiteEnv("lift", **kwargs))
+        envs.append(make_env(args.task, **kwargs))
     backend = os.environ.get("MUJOCO_GL", "unset")
 
     # fresh-seed hard resets (new model; camera envs make a new GL context on the first render)
@@ -111,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     import robosuite
 
     lines = [
-        f"## Rendering cost per control step, lift ({started:%Y-%m-%d})",
+        f"## Rendering cost per control step, {args.task} ({started:%Y-%m-%d})",
         "",
         f"- command: `{command.strip()}`",
         f"- date: {started:%Y-%m-%d %H:%M %Z}; host: {cores} usable cores ({_cpu_model()}), "

@@ -38,8 +38,8 @@ Why this is bitwise the stock result:
 
 ``supported`` tells whether an env fits the transcription (one single-arm robot with robosuite's
 OSC without interpolators, robosuite's ``Controller.update`` / ``SingleArm.control`` /
-``RobotEnv._pre_action``, no MuJoCo control callback, no RK4); otherwise ``RobosuiteEnv`` steps
-stock. The per-control-step work (``_post_action``, the observation) is unchanged.
+``RobotEnv._pre_action`` or a registered pure pass-through of it such as LIBERO's, no MuJoCo
+control callback, no RK4); otherwise ``RobosuiteEnv`` steps stock. The per-control-step work (``_post_action``, the observation) is unchanged.
 """
 
 from __future__ import annotations
@@ -59,6 +59,21 @@ def _maybe_bad(values: np.ndarray) -> bool:
     return not values.dot(values) <= _MJ_MAXVAL_SQ
 
 
+PASSTHROUGH_PRE_ACTIONS: set = set()
+"""``_pre_action`` overrides that only call ``RobotEnv._pre_action`` (LIBERO's
+``BDDLBaseDomain._pre_action``), registered with ``register_passthrough_pre_action``; an env
+whose ``_pre_action`` is one of them steps the fast way too."""
+
+
+def register_passthrough_pre_action(fn) -> None:
+    """Mark ``fn`` (a class's ``_pre_action``) as a pure call of ``RobotEnv._pre_action``.
+
+    Only for overrides whose body is ``super()._pre_action(action, policy_step)``; the fast path
+    still calls ``env._pre_action`` on the policy substep, but not on the others.
+    """
+    PASSTHROUGH_PRE_ACTIONS.add(fn)
+
+
 def supported(env) -> bool:
     """Whether the robosuite env ``env`` fits the fast step (see the module docstring)."""
     import mujoco
@@ -72,7 +87,10 @@ def supported(env) -> bool:
     robot = env.robots[0]
     controller = robot.controller
     return (
-        type(env)._pre_action is RobotEnv._pre_action
+        (
+            type(env)._pre_action is RobotEnv._pre_action
+            or type(env)._pre_action in PASSTHROUGH_PRE_ACTIONS
+        )
         and isinstance(robot, SingleArm)
         and type(robot).control is SingleArm.control
         and type(controller) is OperationalSpaceController

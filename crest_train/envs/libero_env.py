@@ -59,6 +59,7 @@ import numpy as np
 
 from crest_train.envs import cameras as _cameras
 from crest_train.envs.base import ENV_STATE_KEY, Observation, SimState
+from crest_train.envs.fast_step import FastStepper, register_passthrough_pre_action
 from crest_train.envs.libero_eval import NUM_SETTLE_STEPS, SETTLE_ACTION, max_steps_for
 from crest_train.envs.robosuite_env import ROBOSUITE_ENV_TYPE, RobosuiteEnv, _numpy_seed
 from crest_train.envs.tasks import ROBOT_STATE_KEYS, TaskSpec
@@ -254,8 +255,9 @@ class LiberoEnv(RobosuiteEnv):
             every seed a sampled start.
         settle_steps: steps of ``SETTLE_ACTION`` after every start in ``reset`` (OFT's 10).
         task_order_index: LIBERO's task order of the 10-task suites (0: the file order).
-        fast_step: accepted for ``RobosuiteEnv``'s signature (``task.fast_step``) and ignored:
-            LIBERO's ``_pre_action`` keeps the fast stepper off, ``step`` is robosuite's loop.
+        fast_step: step through ``envs.fast_step`` (the default), bitwise robosuite's loop
+            (LIBERO's ``_pre_action`` only calls robosuite's, its ``_post_action`` runs as
+            usual); False: robosuite's own substep loop.
         **env_kwargs: extra ``ControlEnv`` / robosuite keyword arguments (renderer flags and
             ``ignore_done`` are forced).
 
@@ -275,10 +277,9 @@ class LiberoEnv(RobosuiteEnv):
         starts: str = "split",
         settle_steps: int = NUM_SETTLE_STEPS,
         task_order_index: int = 0,
-        fast_step: bool = False,
+        fast_step: bool = True,
         **env_kwargs,
     ):
-        del fast_step  # accepted like RobosuiteEnv's; LIBERO always steps robosuite's own loop
         if starts not in STARTS:
             raise ValueError(f"starts must be one of {', '.join(STARTS)}; got {starts!r}")
         self.suite, self.task_id = parse_task(task)
@@ -296,6 +297,8 @@ class LiberoEnv(RobosuiteEnv):
         self.task = task
         self.task_order_index = int(task_order_index)
         self.starts = starts
+        self.fast_step = bool(fast_step)
+        self._fast_stepper = FastStepper()
         self.settle_steps = int(settle_steps)
         if horizon is None:
             try:
@@ -335,6 +338,9 @@ class LiberoEnv(RobosuiteEnv):
 
         self._control_env = ControlEnv(bddl_file_name=self.bddl_file, **self._kwargs)
         env = self._control_env.env
+        pre_action = type(env)._pre_action
+        if pre_action.__qualname__ == "BDDLBaseDomain._pre_action":  # super() only (v1.4 / pro)
+            register_passthrough_pre_action(pre_action)
         env.set_xml_processor(self._record_xml)
         self._xml = env.model.get_xml()
         return env
@@ -471,25 +477,6 @@ class LiberoEnv(RobosuiteEnv):
         for _ in range(self.settle_steps):
             self.step(SETTLE_ACTION)
 
-    def step(self, action: np.ndarray) -> Observation:
-        """One 20 Hz control step: robosuite's substep loop (LIBERO's ``_post_action``).
-
-        Always robosuite's own loop: LIBERO's env overrides ``_pre_action``, which keeps
-        ``RobosuiteEnv``'s fast stepper off it anyway.
-        """
-        action = np.asarray(action, dtype=np.float64).reshape(-1)
-        if action.shape != (self.action_dim,):
-            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
-        env, sim = self.env, self.env.sim
-        env.timestep += 1
-        for substep in range(self._n_substeps()):
-            sim.forward()
-            env._pre_action(action, substep == 0)
-            sim.step()
-        env.cur_time += env.control_timestep
-        env._post_action(action)  # LIBERO: also _post_process (stove flames, ...)
-        return self.observation()
-
     def success(self) -> bool:
         """LIBERO's ``check_success()``: the BDDL goal holds in the current state."""
         return bool(self._control_env.check_success())
@@ -543,6 +530,8 @@ class LiberoEnv(RobosuiteEnv):
 
     def close(self) -> None:
         """Release the simulator."""
+        if getattr(self, "_fast_stepper", None) is not None:
+            self._fast_stepper.clear()
         if getattr(self, "env", None) is not None:
             self._control_env.close()
             self.env = None

@@ -139,3 +139,32 @@ def test_stock_flag_skips_fast_path(monkeypatch, mixed_actions):
         assert "fast_step" not in env.env_args()["env_kwargs"]
     finally:
         env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["libero_object/0", "libero_10/0"])
+def test_fast_step_is_bitwise_stock_on_libero(task, mixed_actions):
+    """LIBERO (its ``_pre_action`` only calls robosuite's): official and sampled starts, a
+    restore, 150 steps each, bitwise the stock loop (``_post_process`` included)."""
+    pytest.importorskip("libero", reason="LIBERO not installed: uv sync --extra libero")
+    from crest_train.envs.fast_step import supported
+    from crest_train.envs.libero_env import official_seed
+
+    fast, stock = make_env(task), make_env(task, fast_step=False)
+    try:
+        assert fast.fast_step and not stock.fast_step and supported(fast.env)
+        snapshot = None
+        for i, seed in enumerate((official_seed(3), 17)):
+            obs_f, obs_s = fast.reset(seed), stock.reset(seed)
+            assert_same_step(fast, stock, obs_f, obs_s, f"{task} seed {seed} reset")
+            actions = mixed_actions(seed % 1000, STEPS)
+            run_pair(fast, stock, actions[:60], f"{task} seed {seed}")
+            if i == 0:
+                snapshot = stock.snapshot()
+            run_pair(fast, stock, actions[60:], f"{task} seed {seed}")
+        obs_f, obs_s = fast.restore(snapshot), stock.restore(snapshot)
+        assert_same_step(fast, stock, obs_f, obs_s, f"{task} restore")
+        run_pair(fast, stock, mixed_actions(99, STEPS), f"{task} restored")
+    finally:
+        fast.close()
+        stock.close()
