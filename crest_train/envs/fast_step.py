@@ -39,7 +39,8 @@ Why this is bitwise the stock result:
 ``supported`` tells whether an env fits the transcription (one single-arm robot with robosuite's
 OSC without interpolators, robosuite's ``Controller.update`` / ``SingleArm.control`` /
 ``RobotEnv._pre_action`` or a registered pure pass-through of it such as LIBERO's, no MuJoCo
-control callback, no RK4); otherwise ``RobosuiteEnv`` steps stock. The per-control-step work (``_post_action``, the observation) is unchanged.
+control callback, no RK4); otherwise ``RobosuiteEnv`` steps stock. The per-control-step work
+(``_post_action``, the observation) is unchanged.
 """
 
 from __future__ import annotations
