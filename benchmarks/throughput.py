@@ -1,6 +1,6 @@
 """Rollout throughput on robosuite, side by side in one run (issue 9), as markdown tables.
 
-    .venv/bin/python benchmarks/throughput.py [--quick] [--tasks lift stack ...]
+    .venv/bin/python benchmarks/throughput.py [--quick] [--tasks lift libero_object/0 ...]
                                               [--record benchmarks/RESULTS.md]
 
 Sections (every ratio is measured in this run, configurations interleaved round by round,
@@ -52,6 +52,17 @@ from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env  # noqa: E402
 from crest_train.envs.experts import make_expert  # noqa: E402
 
 BUILTIN_TASKS = ("lift", "stack", "pick_place_can", "door")
+LIBERO_TASKS = ("libero_object/0", "libero_10/0")
+"""Added to (a, b) by default when the ``libero`` extra is installed."""
+
+
+def default_tasks() -> list[str]:
+    """The built-in tasks, plus ``LIBERO_TASKS`` when LIBERO imports."""
+    import importlib.util
+
+    return [*BUILTIN_TASKS, *(LIBERO_TASKS if importlib.util.find_spec("libero") else ())]
+
+
 PHASES = (0.25, 0.5, 0.75)
 
 QUICK = {
@@ -343,7 +354,7 @@ def inference(policy, obs_pool: list[dict], batch_sizes: list[int], reps: int) -
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="about a minute: small sizes")
-    parser.add_argument("--tasks", nargs="+", default=list(BUILTIN_TASKS), help="for (a, b)")
+    parser.add_argument("--tasks", nargs="+", default=default_tasks(), help="for (a, b)")
     parser.add_argument("--workers", type=int, default=None, help="N of (d); default: cores")
     parser.add_argument("--record", default=None, help="append the section to this file")
     args = parser.parse_args(argv)
