@@ -128,7 +128,7 @@ def libero_demo_arrays(
                 img = as_image(our_key, demo.obs[our_key])
             except ValueError as exc:
                 raise ValueError(f"{demo.name}: {exc}") from None
-            out[f"obs/{libero_key}"] = img[:, ::-1] if image_convention == "opengl" else img
+            out[f"obs/{libero_key}"] = img[::-1] if image_convention == "opengl" else img
     n = demo.length
     bad = {k: len(v) for k, v in out.items() if len(v) != n}
     if bad:

@@ -9,7 +9,9 @@ Two conventions share the HTTP, retry and chunk-queue code (``RemotePolicy``):
 
 * ``"libero"`` (``OpenVLAOFTRemotePolicy``, for a real OpenVLA-OFT server). The body is what
   OpenVLA-OFT's LIBERO eval builds (``run_libero_eval.prepare_observation``): ``full_image`` and
-  ``wrist_image`` (HWC uint8, rotated 180 degrees as ``libero_utils.get_libero_image`` does),
+  ``wrist_image`` (HWC uint8: LIBERO's raw OpenGL frame turned 180 degrees, as
+  ``libero_utils.get_libero_image`` does, which is our top-row-first image mirrored left to
+  right: ``oft_image``),
   ``state`` = EEF position (3, metres), EEF axis-angle (3, radians; robosuite's
   ``quat2axisangle``), gripper qpos (2) as float64 (8,), and ``instruction``. Each returned action
   goes through ``process_action``: gripper mapped from [0, 1] to [-1, 1] and binarised
@@ -72,9 +74,14 @@ class RemotePolicyError(InputError):
 # LIBERO conventions (pure functions; unit-tested)
 
 
-def rotate_180(image: np.ndarray) -> np.ndarray:
-    """An HWC image turned by 180 degrees (``img[::-1, ::-1]``), as LIBERO's eval feeds OFT."""
-    return np.ascontiguousarray(np.asarray(image)[::-1, ::-1])
+def oft_image(image: np.ndarray) -> np.ndarray:
+    """Our HWC image (top row first) as OpenVLA-OFT's LIBERO eval feeds it, and back.
+
+    OFT's ``get_libero_image`` turns robosuite's raw OpenGL frame (bottom row first: ``raw``)
+    by 180 degrees, ``raw[::-1, ::-1]``. Our renders are ``raw[::-1]`` (``envs.cameras``), so
+    OFT's image is ours mirrored left to right, ``img[:, ::-1]``; the map is its own inverse.
+    """
+    return np.ascontiguousarray(np.asarray(image)[:, ::-1])
 
 
 def quat2axisangle(quat: np.ndarray) -> np.ndarray:
@@ -489,7 +496,7 @@ class RemotePolicy:
         return body
 
     def _image(self, obs: ObservationBatch, key: str, i: int) -> np.ndarray:
-        """Env ``i``'s image under ``key`` rotated 180 degrees, else black 224x224x3.
+        """Env ``i``'s image under ``key`` in OFT's convention (``oft_image``), else black.
 
         Non-224 images are sent at their own size: OFT's server resizes them with its training
         pipeline (``prepare_images_for_vla`` -> ``resize_image_for_policy``).
@@ -500,7 +507,7 @@ class RemotePolicy:
                 raise ValueError(
                     f"{key} must be (B, H, W, 3) uint8, got {image.shape} {image.dtype}"
                 )
-            return rotate_180(image)
+            return oft_image(image)
         if not self._warned_blind:
             warnings.warn(
                 f"no {key} in the observation: sending black {OFT_IMAGE_SIZE}x{OFT_IMAGE_SIZE} "

@@ -16,7 +16,7 @@ Routes:
   * ``libero``: OpenVLA-OFT's LIBERO body (what ``OpenVLAOFTRemotePolicy`` sends): ``state``
     (8,) = EEF position, axis-angle, 2 gripper qpos, mapped back to ``observation.state``
     (position, quaternion xyzw, gripper qpos; ``remote.state_from_libero``); ``full_image`` /
-    ``wrist_image`` (HWC uint8, rotated 180 degrees) turned back into
+    ``wrist_image`` (HWC uint8, OFT's LIBERO convention: ``remote.oft_image``) turned back into
     ``observation.images.agentview`` / ``observation.images.wrist`` when the policy reads
     them; any ``observation.*`` arrays in the body taken as they are (privileged state a real
     OFT server would ignore; they win over the ones rebuilt from ``state`` / images). The
@@ -73,7 +73,7 @@ from crest_train.policies.remote import (
     STATE_KEY,
     WRIST_KEY,
     env_gripper_to_libero,
-    rotate_180,
+    oft_image,
     state_from_libero,
 )
 
@@ -313,7 +313,8 @@ def parse_libero_body(
     """``(obs, session, reset)`` of a decoded OpenVLA-OFT LIBERO body.
 
     ``state`` (8,) becomes ``observation.state`` (1, 9) float32; ``full_image`` /
-    ``wrist_image`` are rotated back by 180 degrees into ``observation.images.agentview`` /
+    ``wrist_image`` are turned back from OFT's convention (``oft_image``) into
+    ``observation.images.agentview`` /
     ``observation.images.wrist`` (1, H, W, 3) uint8 when ``features`` names them (or is
     ``None``); ``observation.*`` arrays in the body are kept as they are and win.
 
@@ -340,7 +341,7 @@ def parse_libero_body(
             raise BadRequest(f"{name} must be an (H, W, 3) uint8 array")
         if image.shape[-1] != 3:
             raise BadRequest(f"{name} must be (H, W, 3), got {image.shape}")
-        obs[key] = rotate_180(image)[None]
+        obs[key] = oft_image(image)[None]
     obs.update(_observation_arrays(body))
     return (obs, *_session_fields(body))
 

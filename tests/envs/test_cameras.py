@@ -143,3 +143,35 @@ def test_no_gl_backend_fails_with_one_clear_line(monkeypatch):
             cameras.offscreen_gl_error.cache_clear()
     message = str(info.value)
     assert "\n" not in message and "no display" in message and "osmesa" in message
+
+
+def test_images_are_robosuites_raw_opengl_frame_flipped_top_row_first(cam_env):
+    """Ground truth for every image convention here (LIBERO export, OpenVLA-OFT's rotation):
+    our image is robosuite's own camera observable (``IMAGE_CONVENTION = "opengl"``) with its
+    rows reversed, not mirrored or rotated."""
+    import robosuite
+    from robosuite import macros
+
+    assert macros.IMAGE_CONVENTION == "opengl"
+    obs = cam_env.reset(0)
+    raw_env = robosuite.make(
+        "Lift",
+        robots="Panda",
+        has_renderer=False,
+        has_offscreen_renderer=True,
+        use_camera_obs=True,
+        camera_names="agentview",
+        camera_heights=SIZE[0],
+        camera_widths=SIZE[1],
+    )
+    try:
+        raw_env.reset()
+        raw_env.sim.set_state_from_flattened(cam_env.sim.get_state().flatten())
+        raw_env.sim.forward()
+        raw = raw_env._get_observations(force_update=True)["agentview_image"]
+    finally:
+        raw_env.close()
+    ours = obs[AGENT].astype(int)
+    assert np.abs(ours - raw[::-1]).mean() < 1.0  # the same scene (the cube size may differ)
+    assert np.abs(ours - raw).mean() > 10 * np.abs(ours - raw[::-1]).mean()
+    assert np.abs(ours - raw[:, ::-1]).mean() > 10 * np.abs(ours - raw[::-1]).mean()

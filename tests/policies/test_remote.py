@@ -21,8 +21,8 @@ from crest_train.policies.remote import (
     RemotePolicyError,
     libero_gripper_to_env,
     libero_state,
+    oft_image,
     quat2axisangle,
-    rotate_180,
 )
 from crest_train.policies.serve import start_app
 
@@ -70,12 +70,14 @@ def state_obs(b, rng):
 # --- pure conventions -------------------------------------------------------------------------
 
 
-def test_rotate_180_is_double_flip():
-    img = np.arange(4 * 3 * 3, dtype=np.uint8).reshape(4, 3, 3)
-    out = rotate_180(img)
-    assert out.shape == img.shape and out.flags["C_CONTIGUOUS"]
-    assert out[0, 0].tolist() == img[3, 2].tolist() and out[3, 2].tolist() == img[0, 0].tolist()
-    np.testing.assert_array_equal(out, np.rot90(img, 2))
+def test_oft_image_is_libero_raw_frame_turned_180_degrees():
+    """OFT feeds raw[::-1, ::-1] (raw: OpenGL, bottom row first); ours is raw[::-1]."""
+    raw = np.arange(4 * 3 * 3, dtype=np.uint8).reshape(4, 3, 3)
+    ours = raw[::-1]
+    out = oft_image(ours)
+    assert out.shape == raw.shape and out.flags["C_CONTIGUOUS"]
+    np.testing.assert_array_equal(out, np.rot90(raw, 2))
+    np.testing.assert_array_equal(oft_image(out), ours)  # its own inverse
 
 
 def test_gripper_normalise_then_invert():
@@ -144,7 +146,7 @@ def test_libero_open_loop_chunk_one_request_per_chunk(chunk):
         body = app.state.bodies[1]  # env 1's request, made at t = 0
         assert set(body) == {"full_image", "wrist_image", "state", "instruction"}  # OFT's keys
         assert body["instruction"] == "lift the cube"
-        np.testing.assert_array_equal(body["full_image"], agent[1][::-1, ::-1])
+        np.testing.assert_array_equal(body["full_image"], agent[1][:, ::-1])
         assert body["wrist_image"].shape == (224, 224, 3) and not body["wrist_image"].any()
         np.testing.assert_array_equal(body["state"], libero_state(first["observation.state"][1]))
         policy.act(state_obs(2, rng) | {"observation.images.agentview": agent})  # queue ran dry
