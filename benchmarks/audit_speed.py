@@ -16,10 +16,11 @@ policy behaviour-cloned briefly on separate scripted train demos. The jobs are t
   the path's wall time), then restored per rollout; one batched policy call per control step
   over ``n_envs`` (8) envs in lockstep; fast stepping (the default); the envs in this process
   (``audit.executor=serial``) or in N worker processes (``process``, N = cores by default).
-  The batches are the app's (``run_jobs`` over ``audit_jobs`` order) or, ``+ model lanes``, the
-  same jobs regrouped so that env i keeps to one demo's model (``lane_batches``): lift samples
-  its cube size when the model is built, so every restore of another demo's snapshot
-  recompiles the model.
+  The batches are cut from the ``audit_jobs`` order (``run_jobs``' default, the app's before
+  model lanes) or, ``+ model lanes`` (the app's audit default since), the same jobs regrouped
+  so that env i keeps to one demo's model (``rollout.model_lanes``): lift samples its cube
+  size when the model is built, so every restore of another demo's snapshot recompiles the
+  model.
 
 Both run the same ``start_env`` / ``step_env`` / ``run_batch`` code: the naive env's ``restore``
 of a candidate snapshot is the prefix replay (checked to land on the snapshot's MuJoCo state,
@@ -61,7 +62,7 @@ from crest_train.app import verified_set  # noqa: E402
 from crest_train.audit.auditor import AuditPlan, audit_jobs  # noqa: E402
 from crest_train.audit.candidates import build_candidates, subset_hash  # noqa: E402
 from crest_train.audit.executor import make_env_pool  # noqa: E402
-from crest_train.audit.rollout import Job, LocalEnvs, run_batch, run_jobs  # noqa: E402
+from crest_train.audit.rollout import Job, LocalEnvs, model_lanes, run_batch, run_jobs  # noqa: E402
 from crest_train.datasets.generate import bc_arrays, generate_demos  # noqa: E402
 from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env  # noqa: E402
 from crest_train.envs.experts import make_expert  # noqa: E402
@@ -242,25 +243,13 @@ def setup(size: dict) -> dict:
 
 
 def lane_batches(jobs, n_envs: int) -> list[list]:
-    """The jobs as lockstep batches in which env i keeps to one model as long as possible.
-
-    Jobs are grouped by model (first appearance, stable), cut into ``n_envs`` contiguous lanes
-    and batch b is job b of every lane, so env i runs lane i: about one recompile per (lane,
-    model) instead of one per (env, model). Only trailing lanes run short, so env i always
-    gets lane i.
-    """
-    models: dict[str, int] = {}
-    order = sorted(
-        range(len(jobs)), key=lambda i: (models.setdefault(jobs[i].start.model_xml, len(models)), i)
-    )
-    ordered = [jobs[i] for i in order]
-    length = -(-len(ordered) // n_envs)
-    lanes = [ordered[i * length : (i + 1) * length] for i in range(n_envs)]
-    return [[lane[b] for lane in lanes if b < len(lane)] for b in range(length)]
+    """The app's audit batches since model lanes became its default (``rollout.model_lanes``)."""
+    return model_lanes(jobs, n_envs)
 
 
 def app_batches(jobs, n_envs: int) -> list[list]:
-    """The app's batches: the jobs in ``audit_jobs`` order, cut every ``n_envs`` (``run_jobs``)."""
+    """The jobs in ``audit_jobs`` order, cut every ``n_envs`` (the app's batches before model
+    lanes, and still ``run_jobs``' default)."""
     return [list(jobs[i : i + n_envs]) for i in range(0, len(jobs), n_envs)]
 
 

@@ -157,8 +157,10 @@ def run_and_record(
         return writer.has(row_key(job.key))
 
     # The full job list with a ``done`` check (not a filtered list): batches keep the make-up
-    # of an uninterrupted run, so a resumed run's policy sees the same batches.
-    for out in run_jobs(envs, policy, jobs, desc=desc, progress=progress, done=done):
+    # of an uninterrupted run, so a resumed run's policy sees the same batches. Model lanes:
+    # each env keeps to one demo's model (far fewer recompiles); rows are keyed, so their
+    # order in the file is the batches'.
+    for out in run_jobs(envs, policy, jobs, desc=desc, progress=progress, done=done, lanes=True):
         batch.append({**out, **common})
         if len(batch) >= len(envs):
             written += writer.append(batch)

@@ -277,6 +277,32 @@ def _chunks(jobs: Sequence[Job], size: int) -> Iterator[Sequence[Job]]:
         yield jobs[i : i + size]
 
 
+def model_lanes(jobs: Sequence[Job], n_envs: int) -> list[list[Job]]:
+    """The jobs as lockstep batches in which env ``i`` keeps to one model as long as it can.
+
+    Restoring a state of another model (another demo of a task that samples object sizes when
+    it builds, e.g. lift's cube) recompiles MuJoCo's model: with batches cut from a
+    state-major job list every env loads every demo's model (``n_envs x n_models``
+    recompiles). Here the jobs are grouped by ``start.model_xml`` (first appearance, stable
+    within a model), cut into ``n_envs`` contiguous lanes, and batch ``b`` is job ``b`` of
+    every lane, so env ``i`` runs lane ``i``: about one recompile per (lane, model). Only
+    trailing lanes run short, so env ``i`` always gets lane ``i``. The layout depends only on
+    ``jobs`` and ``n_envs``.
+
+    Returns:
+        ceil(len(jobs) / n_envs) batches of at most ``n_envs`` jobs, every job once.
+    """
+    models: dict[str, int] = {}
+    order = sorted(
+        range(len(jobs)),
+        key=lambda i: (models.setdefault(jobs[i].start.model_xml, len(models)), i),
+    )
+    ordered = [jobs[i] for i in order]
+    length = -(-len(ordered) // n_envs)
+    lanes = [ordered[i * length : (i + 1) * length] for i in range(n_envs)]
+    return [[lane[b] for lane in lanes if b < len(lane)] for b in range(length)]
+
+
 def run_jobs(
     envs: Sequence[SimEnv] | EnvBackend,
     policy: Policy,
@@ -284,21 +310,25 @@ def run_jobs(
     desc: str = "rollouts",
     progress: bool = True,
     done: Callable[[Job], bool] | None = None,
+    lanes: bool = False,
 ) -> Iterator[dict]:
     """Run all jobs in batches of ``len(envs)``, yielding outcomes as each batch finishes.
 
     Args:
         envs: a list of envs or an env pool (see :func:`run_batch`).
         policy: the batched policy.
-        jobs: the jobs, batched in order.
+        jobs: the jobs, batched in order (``lanes``: in :func:`model_lanes` batches; outcomes
+            then come batch by batch in that order, not in ``jobs`` order).
         desc: progress bar label.
         progress: show a progress bar.
         done: with it, ``jobs`` is the full job list and a batch whose jobs are all done is
             skipped; a batch with any job left runs whole (its done jobs' outcomes are yielded
             too, for the caller to drop), so batch composition never depends on what an
             interrupted run had finished.
+        lanes: batch as :func:`model_lanes` (each env keeps to one model; the audit's layout)
+            instead of consecutive slices of ``jobs``.
     """
-    chunks = list(_chunks(jobs, len(envs)))
+    chunks = model_lanes(jobs, len(envs)) if lanes else list(_chunks(jobs, len(envs)))
     if done is not None:
         chunks = [c for c in chunks if not all(done(j) for j in c)]
     bar = tqdm(total=sum(map(len, chunks)), desc=desc, disable=not progress, leave=False)

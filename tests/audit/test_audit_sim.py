@@ -156,3 +156,46 @@ def test_tracking_oracle_rows_join_policy_rows(setup, tmp_path):
         (j.key["state_id"], j.sigma, j.key["seed_index"]) for j in audit_jobs(plan, "s", "p")
     }
     assert {(r["state_id"], r["sigma"], r["seed_index"]) for r in rows} == policy_keys
+
+
+def _switches(batches) -> int:
+    """Model changes summed over env slots (slot i runs job i of every batch)."""
+    n = 0
+    for i in range(max(map(len, batches))):
+        models = [b[i].start.model_xml for b in batches if i < len(b)]
+        n += sum(a != b for a, b in zip(models, models[1:], strict=False))
+    return n
+
+
+def test_model_lanes_keep_each_env_on_one_model():
+    from types import SimpleNamespace
+
+    from crest_train.audit.rollout import model_lanes
+
+    # 3 demos (models a, b, c) x 4 jobs each, state-major as audit_jobs makes them
+    jobs = [
+        SimpleNamespace(start=SimpleNamespace(model_xml=m), id=f"{m}{k}")
+        for m in "abc"
+        for k in range(4)
+    ]
+    batches = model_lanes(jobs, 4)
+    assert [len(b) for b in batches] == [4, 4, 4]
+    assert sorted(j.id for b in batches for j in b) == sorted(j.id for j in jobs)
+    plain = [jobs[i : i + 4] for i in range(0, 12, 4)]  # every slot sees a, b, c
+    assert (_switches(plain), _switches(batches)) == (8, 2)  # lanes: a a a | a b b | b b c | c c c
+    assert [len(b) for b in model_lanes(jobs[:5], 3)] == [3, 2]  # only trailing lanes short
+
+
+def test_model_lanes_give_the_same_rows(setup, tmp_path):
+    """A per-env policy (the closed-loop expert): lanes change batch make-up, not outcomes."""
+    import json
+
+    _, envs, cands, verdicts = setup
+    plan = _plan(cands, verdicts)
+    jobs = audit_jobs(plan, "s", "scripted")
+    policy = ScriptedPolicy(lambda: make_expert("lift"), envs)
+    rows = {}
+    for lanes in (False, True):
+        outs = list(run_jobs(envs, policy, jobs, progress=False, lanes=lanes))
+        rows[lanes] = sorted(json.dumps(o, sort_keys=True) for o in outs)
+    assert rows[True] == rows[False] and len(rows[True]) == len(jobs)
