@@ -72,3 +72,16 @@ def test_other_task_is_refused(recorded):
     env, _, files = recorded
     with pytest.raises(InputError, match="demos of task 'libero_object/0', but task.name is"):
         read_checked_demos(files["init_state"], "libero_object/1", 7, env)
+
+
+def test_libero_own_dataset_reader_reads_our_file(recorded, capsys):
+    """LIBERO's ``dataset_utils.get_dataset_info`` (its robomimic-style stats reader) parses
+    the file: demo keys, actions, ``problem_info`` language, ``env_args``."""
+    from libero.libero.utils.dataset_utils import get_dataset_info
+
+    env, demos, files = recorded
+    get_dataset_info(str(files["init_state"]), verbose=False)
+    out = capsys.readouterr().out
+    assert f"total trajectories: {len(demos)}" in out
+    assert f"total transitions: {sum(d.length for d in demos)}" in out
+    assert f"language instruction: {env.language}" in out
