@@ -257,14 +257,20 @@ def _sum_budgets(budgets: list[dict]) -> dict:
 
 @dataclass
 class TaskRun:
-    """One task's part of a run: its files, demos, envs, matched audit plan and reset set."""
+    """One task's part of a run: its files, demos, envs, matched audit plan and reset set.
+
+    The in-process envs (``envs``, ``n_envs`` of them; ``env0`` builds only the first) and the
+    executor's pool are built on first use; ``release`` frees them between a suite's tasks (a
+    LIBERO env holds ~0.3 GB: eight per task for ten tasks do not fit in 24 GB) and they are
+    rebuilt on the next use (restores are exact, so rows do not depend on it).
+    """
 
     task: str
     dir: Path
     make_env: object
+    n_envs: int = 1
     train_demos: list = field(default_factory=list)
     audit_demos: list = field(default_factory=list)
-    envs: list = field(default_factory=list)
     plan: object = None
     starts: list = field(default_factory=list)
     resets: list = field(default_factory=list)
@@ -273,6 +279,22 @@ class TaskRun:
     reached: object = None
     pool: object = None
     """The audit's env pool (``audit.executor`` other than serial), built on first use."""
+    _envs: list = field(default_factory=list)
+
+    def _ensure(self, n: int) -> list:
+        while len(self._envs) < n:
+            self._envs.append(self.make_env())
+        return self._envs
+
+    @property
+    def envs(self) -> list:
+        """The ``n_envs`` in-process envs (built on first use)."""
+        return self._ensure(self.n_envs)
+
+    @property
+    def env0(self):
+        """The first in-process env (setup, oracles, official starts); builds only it."""
+        return self._ensure(1)[0]
 
     def rollout_envs(self, a) -> object:
         """Where audit rollouts step: the in-process envs, or the executor's pool."""
@@ -285,13 +307,18 @@ class TaskRun:
             self.pool = make_env_pool(a.executor, self.make_env, a.n_envs, a.n_workers, **kw)
         return self.pool
 
-    def close(self) -> None:
-        """Close the envs and the pool."""
-        for env in self.envs:
+    def release(self) -> None:
+        """Close the envs and the pool; the next use builds them again."""
+        for env in self._envs:
             env.close()
+        self._envs.clear()
         if self.pool is not None:
             self.pool.close()
             self.pool = None
+
+    def close(self) -> None:
+        """Close the envs and the pool."""
+        self.release()
 
 
 class Runner:
@@ -345,8 +372,8 @@ class Runner:
 
         a, pb = self.cfg.audit, self.progress
         tr.train_demos, tr.audit_demos = prepare_demos(self.cfg, tr.task, tr.make_env, tr.dir, pb)
-        tr.envs = [tr.make_env() for _ in range(a.n_envs)]
-        env0 = tr.envs[0]
+        tr.n_envs = a.n_envs
+        env0 = tr.env0
         cands, verdicts, kept = verified_set(
             env0, tr.audit_demos, a.phases, a.zero_steps, pb, a.construction
         )
@@ -386,6 +413,15 @@ class Runner:
             }
             for c, v in zip(cands, verdicts, strict=True)
         ]
+        self._done_with(tr)
+
+    def _done_with(self, tr: TaskRun) -> None:
+        """Free a suite task's envs until its next phase (one task's envs alive at a time).
+
+        Not for ``policy=expert``: that policy acts through the envs it was built with.
+        """
+        if len(self.tasks) > 1 and self.cfg.policy.type != "expert":
+            tr.release()
 
     def audit(self, stage: str, policies: dict) -> None:
         """Official starts and the CREST grid of every task for one stage's policies, as rows.
@@ -402,7 +438,7 @@ class Runner:
         a = self.cfg.audit
         base = not self.info["stages"]
         for t, tr in self.tasks.items():
-            env0, pid = tr.envs[0], policies[t].policy_id
+            env0, pid = tr.env0, policies[t].policy_id
             jobs = official_start_jobs(
                 tr.starts, env0.task, env0.horizon, stage, pid, a.start_sigmas, a.seed
             )
@@ -413,8 +449,9 @@ class Runner:
                 jobs += full_horizon_jobs(tr.plan, stage, pid, a.auc_upper)
             desc = f"audit {stage}" + (f" {t}" if len(self.tasks) > 1 else "")
             run_and_record(
-                tr.envs, policies[t], jobs, self.writer, self.common, desc, self.progress
+                tr.rollout_envs(a), policies[t], jobs, self.writer, self.common, desc, self.progress
             )
+            self._done_with(tr)
         self.info["stages"].append(stage)
 
     def stage(self, i: int, policies: dict, arm: str, algo, parent: str) -> tuple[str, dict]:
@@ -425,6 +462,7 @@ class Runner:
         out, budgets = {}, {}
         for t, tr in self.tasks.items():
             out[t], budgets[t] = self._stage_task(tr, i, arm, algo, policies[t], parent)
+            self._done_with(tr)
         if all(b is not None for b in budgets.values()):
             self.info["budgets"][name] = {
                 "budget": _sum_budgets([b["budget"] for b in budgets.values()]),
@@ -533,7 +571,7 @@ class Runner:
                 p.type,
                 url=p.url,
                 instruction=p.instruction,
-                n_envs=len(tr.envs),
+                n_envs=tr.n_envs,
                 **(oft if p.type == "openvla_oft_remote" else {}),
             )
         return make_policy(p.type)
@@ -559,6 +597,7 @@ class Runner:
         }
         self.info.setdefault("policy_reached", {})[tr.task] = counts
         (tr.dir / "policy_reached.json").write_text(json.dumps(verdicts, indent=1))
+        self._done_with(tr)
 
     def oracle(self) -> None:
         """The configured oracles on every task's audit set (policy-independent, once)."""
@@ -567,9 +606,8 @@ class Runner:
         for tr in self.tasks.values():
             demos = {d.name: d for d in tr.audit_demos}
             for kind in self.cfg.audit.oracles:
-                run_oracle(
-                    tr.envs[0], tr.plan, demos, self.writer, self.common, kind, self.progress
-                )
+                run_oracle(tr.env0, tr.plan, demos, self.writer, self.common, kind, self.progress)
+            self._done_with(tr)
 
     def run(self) -> dict:
         """The whole loop; returns the metrics written to metrics.json."""

@@ -442,6 +442,12 @@ class Config:
                 path = self.policy.checkpoint_for(t)
                 _check(Path(path).is_dir(), "policy.checkpoint", f"no checkpoint at '{path}'")
         _check(
+            self.policy.type != "expert" or self.audit.executor == "serial",
+            "audit.executor",
+            f"policy 'expert' reads the envs it acts in: use audit.executor=serial, not "
+            f"'{self.audit.executor}'",
+        )
+        _check(
             self.stages == 0 or self.policy.trainable,
             "stages",
             f"policy '{self.policy.type}' cannot be trained; use stages=0 (audit only)",

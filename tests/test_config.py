@@ -60,6 +60,10 @@ def test_experiment_presets_differ():
         ("arms=[dart,dart]", "arms: repeated arm"),
         ("algo.reset_sigma_dist=gamma", "unknown algo.reset_sigma_dist 'gamma'"),
         ("algo.curriculum_threshold=2", "algo.curriculum_threshold: must be in"),
+        (
+            "policy=expert stages=0 audit.executor=process",
+            "audit.executor: policy 'expert' reads the envs it acts in",
+        ),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):
