@@ -314,7 +314,7 @@ def render_markdown(metrics: dict, info: dict) -> str:
             f"{100 * metrics['clean_tol']:g} points of the base; 'gap closed' is the share of "
             f"the base's R_0 - R_{metrics['auc_upper']:g} gap closed at "
             f"sigma {metrics['auc_upper']:g}; 'vs initial-state twin' is the paired AUC "
-            "difference against the same algo trained from official starts only.",
+            "difference against the same algo reset only to the train demos' initial states.",
             "",
         ]
     if info.get("base_training"):
