@@ -72,6 +72,7 @@ DEFAULT_HORIZON = 520
 """Policy steps for suites without an OFT limit (``libero_100``, ...): libero_10's."""
 
 _RESET_CACHE_SIZE = 64
+"""Cached starts (>= the 50 official initial states of a task)."""
 
 OFFICIAL_SEED0 = 100_000
 """``reset`` seed of official initial state 0 under ``starts="split"`` (``audit.official_seed``'s
@@ -84,8 +85,6 @@ def official_seed(k: int) -> int:
     """The ``reset`` seed of official initial state ``k`` under ``starts="split"``."""
     return OFFICIAL_SEED0 + int(k)
 
-
-"""Cached starts (>= the 50 official initial states of a task)."""
 
 _FORCED_KWARGS = {
     "has_renderer": False,
