@@ -242,11 +242,6 @@ def setup(size: dict) -> dict:
     }
 
 
-def lane_batches(jobs, n_envs: int) -> list[list]:
-    """The app's audit batches since model lanes became its default (``rollout.model_lanes``)."""
-    return model_lanes(jobs, n_envs)
-
-
 def app_batches(jobs, n_envs: int) -> list[list]:
     """The jobs in ``audit_jobs`` order, cut every ``n_envs`` (the app's batches before model
     lanes, and still ``run_jobs``' default)."""
@@ -273,7 +268,7 @@ def expected_recompiles(batches) -> int:
 def run_optimised(pool, policy, jobs, builder, demos, kept, layout) -> dict:
     """Snapshots by one prefix replay per demo, restored per rollout; batched policy.
 
-    ``layout``: ``app_batches`` (the app's order) or ``lane_batches`` (model-affine).
+    ``layout``: ``app_batches`` (job order) or ``model_lanes`` (model-affine, the app's).
     """
     t0 = time.perf_counter()
     wanted = {c.demo for c in kept}
@@ -431,8 +426,8 @@ def main(argv: list[str] | None = None) -> int:
         "naive (serial, stock, replay, B=1)": None,
         "optimised serial": (serial, app_batches),
         f"optimised {px}": (process, app_batches),
-        "optimised serial + model lanes": (serial, lane_batches),
-        f"optimised {px} + model lanes": (process, lane_batches),
+        "optimised serial + model lanes": (serial, model_lanes),
+        f"optimised {px} + model lanes": (process, model_lanes),
     }
     names = list(paths)
     naive_name = names[0]
@@ -560,7 +555,8 @@ def main(argv: list[str] | None = None) -> int:
         "the cube size when the model is built); every path starts with envs holding a model "
         "of no demo; counted in this process, or for the workers the number the batch layout "
         "implies. Model lanes: the same jobs regrouped so env i keeps to one demo's model "
-        "(`lane_batches`). A recompile here is MuJoCo's compile plus robosuite's `MjSim.free`, "
+        "(`rollout.model_lanes`). A recompile here is MuJoCo's compile plus robosuite's "
+        "`MjSim.free`, "
         f"which runs `gc.collect()`: {1e3 * sorted(gc_times)[1]:.0f} ms in this process "
         "(torch, lerobot and the demos loaded).",
         f"- policy calls: optimised {total[names[1]]['policy_calls']} (batches of {n_envs}), "

@@ -51,18 +51,19 @@ def run_pair(fast, stock, actions, where: str) -> None:
         assert_same_step(fast, stock, obs_f, obs_s, f"{where}, step {t}")
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("task", TASKS)
-def test_fast_step_is_bitwise_stock(task, mixed_actions):
-    """150 steps from two seeds, then from a snapshot of another episode (recompiled model)."""
+def check_against_stock(task: str, seeds, mixed_actions) -> None:
+    """150 steps from each seed, then from a mid-episode snapshot of the first (recompiled
+    model), fast and stock side by side, every step bitwise."""
+    from crest_train.envs.fast_step import supported
+
     fast, stock = make_env(task), make_env(task, fast_step=False)
-    assert fast.fast_step and not stock.fast_step
     try:
+        assert fast.fast_step and not stock.fast_step and supported(fast.env)
         snapshot = None
-        for i, seed in enumerate(SEEDS):
+        for i, seed in enumerate(seeds):
             obs_f, obs_s = fast.reset(seed), stock.reset(seed)
             assert_same_step(fast, stock, obs_f, obs_s, f"{task} seed {seed} reset")
-            actions = mixed_actions(seed, STEPS)
+            actions = mixed_actions(seed % 1000, STEPS)
             run_pair(fast, stock, actions[:60], f"{task} seed {seed}")
             if i == 0:
                 snapshot = stock.snapshot()  # mid-episode, from the stock env
@@ -73,6 +74,13 @@ def test_fast_step_is_bitwise_stock(task, mixed_actions):
     finally:
         fast.close()
         stock.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
+def test_fast_step_is_bitwise_stock(task, mixed_actions):
+    """150 steps from two seeds, then from a snapshot of another episode (recompiled model)."""
+    check_against_stock(task, SEEDS, mixed_actions)
 
 
 def test_update_controller_matches_robosuite_update(lift_env, mixed_actions):
@@ -147,24 +155,6 @@ def test_fast_step_is_bitwise_stock_on_libero(task, mixed_actions):
     """LIBERO (its ``_pre_action`` only calls robosuite's): official and sampled starts, a
     restore, 150 steps each, bitwise the stock loop (``_post_process`` included)."""
     pytest.importorskip("libero", reason="LIBERO not installed: uv sync --extra libero")
-    from crest_train.envs.fast_step import supported
     from crest_train.envs.libero_env import official_seed
 
-    fast, stock = make_env(task), make_env(task, fast_step=False)
-    try:
-        assert fast.fast_step and not stock.fast_step and supported(fast.env)
-        snapshot = None
-        for i, seed in enumerate((official_seed(3), 17)):
-            obs_f, obs_s = fast.reset(seed), stock.reset(seed)
-            assert_same_step(fast, stock, obs_f, obs_s, f"{task} seed {seed} reset")
-            actions = mixed_actions(seed % 1000, STEPS)
-            run_pair(fast, stock, actions[:60], f"{task} seed {seed}")
-            if i == 0:
-                snapshot = stock.snapshot()
-            run_pair(fast, stock, actions[60:], f"{task} seed {seed}")
-        obs_f, obs_s = fast.restore(snapshot), stock.restore(snapshot)
-        assert_same_step(fast, stock, obs_f, obs_s, f"{task} restore")
-        run_pair(fast, stock, mixed_actions(99, STEPS), f"{task} restored")
-    finally:
-        fast.close()
-        stock.close()
+    check_against_stock(task, (official_seed(3), 17), mixed_actions)
