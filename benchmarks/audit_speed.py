@@ -60,12 +60,12 @@ import numpy as np  # noqa: E402
 
 from crest_train.app import verified_set  # noqa: E402
 from crest_train.audit.auditor import AuditPlan, audit_jobs  # noqa: E402
-from crest_train.audit.candidates import build_candidates, subset_hash  # noqa: E402
 from crest_train.audit.executor import make_env_pool  # noqa: E402
 from crest_train.audit.rollout import Job, LocalEnvs, model_lanes, run_batch, run_jobs  # noqa: E402
 from crest_train.datasets.generate import bc_arrays, generate_demos  # noqa: E402
 from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env  # noqa: E402
 from crest_train.envs.experts import make_expert  # noqa: E402
+from crest_train.states.candidates import build_candidates, subset_hash  # noqa: E402
 
 TASK = "lift"
 PHASES = (0.5, 0.75)

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from crest_train.config import Config, InputError
+from crest_train.config import Config
+from crest_train.errors import InputError
 
 
 def code_version() -> str:
@@ -178,8 +179,8 @@ def read_checked_demos(path: Path, task: str, action_dim: int, env=None) -> list
 
 def verified_set(env, demos, phases, zero_steps, progress: bool = True, construction="replay"):
     """Candidates (by ``construction``), their verdicts, and the verified ones (in order)."""
-    from crest_train.audit.candidates import verify
-    from crest_train.audit.injection import build_candidates_by
+    from crest_train.states.candidates import verify
+    from crest_train.states.injection import build_candidates_by
 
     cands = build_candidates_by(env, demos, phases, construction, progress)
     verdicts = verify(env, cands, demos, zero_steps, progress)
@@ -341,8 +342,8 @@ class Runner:
 
     def setup(self) -> None:
         """Per task: demos, envs, the verified sets and official starts; then one matched plan."""
-        from crest_train.audit.candidates import subset_hash
         from crest_train.audit.rows import RowWriter
+        from crest_train.states.candidates import subset_hash
 
         for tr in self.tasks.values():
             tr.dir.mkdir(parents=True, exist_ok=True)
@@ -516,7 +517,7 @@ class Runner:
     def labeller(tr: TaskRun, algo):
         """The stage's expert: the task's scripted one, or the demo-tracking labeller."""
         from crest_train.envs.experts import make_expert
-        from crest_train.envs.experts.corrective import CorrectiveLabeller
+        from crest_train.states.corrective import CorrectiveLabeller
 
         if algo.expert == "corrective":
             return CorrectiveLabeller(tr.train_demos)
@@ -524,15 +525,15 @@ class Runner:
 
     def _fragility(self, tr: TaskRun, parent: str) -> dict[str, float]:
         """``task/phase`` -> failure rate at sigma > 0 in ``parent``'s audit of this task."""
-        from crest_train.algos.reset_source import fragility_from_rows
         from crest_train.audit.rows import read_rows
+        from crest_train.states.reset_source import fragility_from_rows
 
         rows = [r for r in read_rows(self.writer.path) if r.get("task", tr.task) == tr.task]
         return fragility_from_rows(rows, parent)
 
     def reset_states(self, tr: TaskRun, resets: str = "crest"):
         """A task's reset source: verified train states, or the train demos' initial states."""
-        from crest_train.audit.candidates import Candidate
+        from crest_train.states.candidates import Candidate
 
         if resets == "crest":
             return tr.resets

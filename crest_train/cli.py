@@ -33,7 +33,7 @@ def run_from_hydra(cfg: DictConfig, command: str) -> float | None:
 
     torch.set_num_threads(1)
     from crest_train.app import Runner
-    from crest_train.config import InputError
+    from crest_train.errors import InputError
     from crest_train.logging_wandb import start_wandb
 
     wb = start_wandb(obj, run_dir)

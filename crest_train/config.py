@@ -12,10 +12,6 @@ from dataclasses import dataclass, field
 from hydra.core.config_store import ConfigStore
 
 
-class InputError(ValueError):
-    """A user input (a file, a field, a policy) the run cannot use; the CLI prints one line."""
-
-
 def _check(cond: bool, field_name: str, msg: str) -> None:
     if not cond:
         raise ValueError(f"config error: {field_name}: {msg}")
@@ -194,10 +190,10 @@ class AuditConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from crest_train.audit.perturbations import known_perturbations
+        from crest_train.states.perturbations import known_perturbations
 
         _check_name("audit.family", self.family, known_perturbations())
-        from crest_train.audit.injection import CONSTRUCTIONS
+        from crest_train.states.injection import CONSTRUCTIONS
 
         _check_name("audit.construction", self.construction, sorted(CONSTRUCTIONS))
         _check(bool(self.phases), "audit.phases", "must not be empty")
@@ -300,7 +296,7 @@ class AlgoConfig:
 
     def __post_init__(self) -> None:
         from crest_train.algos import known_algos
-        from crest_train.audit.perturbations import known_perturbations
+        from crest_train.states.perturbations import known_perturbations
 
         _check_name("algo", self.name, known_algos())
         _check_name("algo.reset_family", self.reset_family, known_perturbations())
@@ -310,7 +306,7 @@ class AlgoConfig:
             "algo.reset_sigmas",
             f"must be non-empty and >= 0, got {list(self.reset_sigmas)}",
         )
-        from crest_train.algos.reset_source import known_sigma_dists
+        from crest_train.states.reset_source import known_sigma_dists
 
         _check_name("algo.reset_sigma_dist", self.reset_sigma_dist, known_sigma_dists())
         rng = list(self.reset_sigma_range)

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crest_train.audit.candidates import Candidate
 from crest_train.envs.base import SimEnv
+from crest_train.states.candidates import Candidate
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """The shared episode loop of the stages that act from CREST resets (DART, DAgger, filtered BC).
 
-Episode i starts at reset i of a :class:`~crest_train.algos.reset_source.ResetSource` built from
+Episode i starts at reset i of a :class:`~crest_train.states.reset_source.ResetSource` built from
 the config: a verified train-split state (cycled in order, or drawn toward the parent audit's
 fragile cells with ``cfg.fragility_weighted``), perturbed by ``cfg.reset_family`` at a sigma
 drawn from ``cfg.reset_sigma_dist`` (default ``choice`` over ``cfg.reset_sigmas``) with seed
@@ -19,8 +19,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from crest_train.algos.base import Stage, StageContext
-from crest_train.algos.reset_source import source_from_cfg
-from crest_train.audit.seeds import stable_seed
+from crest_train.states.reset_source import source_from_cfg
+from crest_train.states.seeds import stable_seed
 
 
 class ResetStage(Stage):

@@ -26,8 +26,6 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from crest_train.algos.base import StageContext, StageResult
-from crest_train.audit.perturbations import make_perturbation
-from crest_train.audit.seeds import stable_seed
 from crest_train.policies.residual import (
     OBS_KEYS,
     ResidualNet,
@@ -35,6 +33,8 @@ from crest_train.policies.residual import (
     concat_obs,
     mlp_trunk,
 )
+from crest_train.states.perturbations import make_perturbation
+from crest_train.states.seeds import stable_seed
 
 GAMMA = 0.99
 LAMBDA = 0.95

@@ -12,12 +12,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from crest_train.audit.candidates import Candidate
 from crest_train.audit.rollout import Job, run_jobs, run_open_loop
 from crest_train.audit.rows import RowWriter, row_key
-from crest_train.audit.seeds import stable_seed
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.policies.base import Policy
+from crest_train.states.candidates import Candidate
+from crest_train.states.seeds import stable_seed
 
 
 @dataclass(frozen=True)
@@ -237,7 +237,7 @@ def run_oracle(
     """
     from tqdm.auto import tqdm
 
-    from crest_train.envs.experts.corrective import DemoTrackingExpert
+    from crest_train.states.corrective import DemoTrackingExpert
 
     ks = {c.state_id: (c.demo, c.k) for c in plan.states}
     todo = [j for j in oracle_jobs(plan, kind) if not writer.has(row_key(j.key))]

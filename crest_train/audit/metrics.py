@@ -14,9 +14,7 @@ import numpy as np
 from crest_train.audit.stats import (
     paired_bootstrap_diff,
     recovery_radius,
-    row_task,
     small_disturbance_auc,
-    state_task,
     task_clustered_paired_diff,
     wilson_interval,
 )
@@ -27,6 +25,7 @@ from crest_train.audit.tables import (
     recovery_given_oracle,
     scale_audit,
 )
+from crest_train.states.ids import row_task, state_task
 
 
 def _rate(rows: Sequence[dict]) -> dict:

@@ -12,10 +12,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from crest_train.audit.candidates import Candidate
 from crest_train.audit.rollout import Job, run_jobs, stack_obs
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.policies.base import Policy
+from crest_train.states.candidates import Candidate
 
 
 def rollout_snapshots(

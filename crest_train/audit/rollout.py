@@ -19,9 +19,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from tqdm.auto import tqdm
 
-from crest_train.audit.perturbations import make_perturbation
 from crest_train.envs.base import Observation, SimEnv, SimState
 from crest_train.policies.base import Policy
+from crest_train.states.perturbations import make_perturbation
 
 INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
 """MuJoCo warnings that mean the simulation went unstable (``mj_step`` resets the data after
@@ -91,7 +91,7 @@ def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
     env.restore(job.start)
     clear_instability_warnings(env)
     if job.family == "none" or job.sigma == 0.0:
-        from crest_train.audit.fidelity import no_change
+        from crest_train.states.fidelity import no_change
 
         return env.observation(), no_change(env)
     measures = make_perturbation(job.family)(env, job.sigma, np.random.default_rng(job.noise_seed))

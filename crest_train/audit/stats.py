@@ -7,11 +7,12 @@ All rates are fractions in [0, 1]; sigmas are in the perturbation family's unit 
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 
 import numpy as np
 from scipy import stats as _scipy_stats
+
+from crest_train.states.ids import row_task
 
 
 def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -377,23 +378,6 @@ def split_errors(rows: Sequence[dict]) -> tuple[list[dict], int]:
     """The ``status == "ok"`` rows, and how many rows were left out as errors."""
     ok = [r for r in rows if r.get("status", "ok") == "ok"]
     return ok, len(rows) - len(ok)
-
-
-_LIBERO_STATE = re.compile(r"^(libero_[A-Za-z0-9_.]+/\d+)/")
-
-
-def state_task(state_id: str) -> str:
-    """The task of a state id: its part before the first "/", two parts for LIBERO.
-
-    ``lift/demo_0/tau0.5`` -> ``lift``; ``libero_object/3/demo_0/tau0.5`` -> ``libero_object/3``.
-    """
-    match = _LIBERO_STATE.match(state_id)
-    return match.group(1) if match else state_id.split("/", 1)[0]
-
-
-def row_task(row: dict) -> str:
-    """A row's task: its ``task`` field, else its ``state_id``'s task (``state_task``)."""
-    return row.get("task") or state_task(str(row["state_id"]))
 
 
 def _at_sigma(rows: Sequence[dict], sigma: float | None) -> list[dict]:

@@ -17,13 +17,13 @@ from crest_train.audit.stats import (
     outcome_arrays,
     paired_bootstrap_diff,
     paired_outcome_arrays,
-    row_task,
     small_disturbance_auc,
     split_errors,
     state_clustered_bootstrap,
     task_clustered_bootstrap,
     task_clustered_paired_diff,
 )
+from crest_train.states.ids import row_task
 
 
 def _count(rows: Sequence[dict]) -> dict:

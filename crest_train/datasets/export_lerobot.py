@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crest_train.datasets.robomimic_hdf5 import Demo
+from crest_train.states.demo import Demo
 
 STATE_KEY = "observation.state"
 ENV_STATE_KEY = "observation.environment_state"

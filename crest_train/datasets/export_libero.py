@@ -44,8 +44,9 @@ import h5py
 import numpy as np
 
 from crest_train.datasets.export_lerobot import as_image
-from crest_train.datasets.robomimic_hdf5 import Demo, write_snapshot
+from crest_train.datasets.robomimic_hdf5 import write_snapshot
 from crest_train.policies.remote import quat2axisangle
+from crest_train.states.demo import Demo
 
 STATE_KEY = "observation.state"
 IMAGE_KEYS = {

@@ -7,8 +7,8 @@ from collections.abc import Callable
 import numpy as np
 from tqdm.auto import tqdm
 
-from crest_train.datasets.robomimic_hdf5 import Demo
 from crest_train.envs.base import SimEnv
+from crest_train.states.demo import Demo
 
 
 def _obs_array(key: str, values: list) -> np.ndarray:

@@ -27,7 +27,8 @@ import h5py
 import numpy as np
 
 from crest_train.datasets.generate import _obs_array
-from crest_train.datasets.robomimic_hdf5 import Demo, _read_snapshot, demo_names
+from crest_train.datasets.robomimic_hdf5 import _read_snapshot, demo_names
+from crest_train.states.demo import Demo
 
 OUR_STATE_OBS = "observation.state"
 

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from crest_train.config import InputError
+from crest_train.errors import InputError
 from crest_train.policies.base import ObservationBatch
 
 STATE_KEY = "observation.state"

@@ -9,14 +9,14 @@ from crest_train.algos import make_algo
 from crest_train.algos.base import StageContext
 from crest_train.algos.dagger import beta_schedule
 from crest_train.app import verified_set
-from crest_train.audit.perturbations import make_perturbation
-from crest_train.audit.seeds import stable_seed
 from crest_train.config import AlgoConfig
 from crest_train.datasets.generate import bc_arrays, generate_demos
 from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
 from crest_train.envs.experts import make_expert
 from crest_train.policies import make_policy
 from crest_train.policies.bc import train_bc
+from crest_train.states.perturbations import make_perturbation
+from crest_train.states.seeds import stable_seed
 
 
 @pytest.fixture(scope="module")

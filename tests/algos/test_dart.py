@@ -49,8 +49,8 @@ def test_dart_collects_clean_labels_from_resets(ctx):
     # Labels are the expert's clean actions: re-labelling the first state of episode 0 gives it.
     env = ctx.make_env()
     env.restore(ctx.resets[0].state)
-    from crest_train.audit.perturbations import make_perturbation
-    from crest_train.audit.seeds import stable_seed
+    from crest_train.states.perturbations import make_perturbation
+    from crest_train.states.seeds import stable_seed
 
     make_perturbation("robot_joint")(env, 0.03, np.random.default_rng(stable_seed(5, 0, "reset")))
     expert = make_expert("lift")
@@ -82,7 +82,7 @@ def test_label_budget_matches_data_across_algos(ctx):
 def test_dart_with_the_corrective_labeller_tracks_each_states_demo(ctx, demos):
     from dataclasses import replace
 
-    from crest_train.envs.experts.corrective import CorrectiveLabeller
+    from crest_train.states.corrective import CorrectiveLabeller
 
     labeller = CorrectiveLabeller(demos)
     cctx = replace(ctx, expert=labeller)
@@ -93,8 +93,8 @@ def test_dart_with_the_corrective_labeller_tracks_each_states_demo(ctx, demos):
     # The first label is the servo toward the reset state's own demo at its index.
     env = ctx.make_env()
     env.restore(ctx.resets[0].state)
-    from crest_train.audit.perturbations import make_perturbation
-    from crest_train.audit.seeds import stable_seed
+    from crest_train.states.perturbations import make_perturbation
+    from crest_train.states.seeds import stable_seed
 
     make_perturbation("robot_joint")(env, 0.03, np.random.default_rng(stable_seed(5, 0, "reset")))
     fresh = CorrectiveLabeller(demos)

@@ -10,7 +10,10 @@ import torch
 from crest_train.algos import make_algo
 from crest_train.algos.base import StageContext
 from crest_train.algos.dart import DART
-from crest_train.algos.reset_source import (
+from crest_train.config import AlgoConfig
+from crest_train.states.candidates import Candidate
+from crest_train.states.perturbations import make_perturbation
+from crest_train.states.reset_source import (
     ResetSource,
     ResetSpec,
     fragility_from_rows,
@@ -22,10 +25,7 @@ from crest_train.algos.reset_source import (
     source_from_cfg,
     weighted_sampler_cls,
 )
-from crest_train.audit.candidates import Candidate
-from crest_train.audit.perturbations import make_perturbation
-from crest_train.audit.seeds import stable_seed
-from crest_train.config import AlgoConfig
+from crest_train.states.seeds import stable_seed
 
 torch.set_num_threads(1)
 

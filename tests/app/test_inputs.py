@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from crest_train.app import read_checked_demos
-from crest_train.config import InputError
 from crest_train.datasets.generate import generate_demos
 from crest_train.datasets.robomimic_hdf5 import write_demos
 from crest_train.envs import make_env
 from crest_train.envs.experts import make_expert
+from crest_train.errors import InputError
 
 
 @pytest.fixture(scope="module")

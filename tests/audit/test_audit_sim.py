@@ -4,8 +4,6 @@ import numpy as np
 import pytest
 
 from crest_train.audit.auditor import AuditPlan, audit_jobs, run_and_record
-from crest_train.audit.candidates import build_candidates, subset_hash, verify
-from crest_train.audit.perturbations import make_perturbation
 from crest_train.audit.rollout import run_jobs
 from crest_train.audit.rows import RowWriter, read_rows
 from crest_train.datasets.generate import generate_demos
@@ -13,6 +11,8 @@ from crest_train.envs import make_env
 from crest_train.envs.experts import make_expert
 from crest_train.policies.scripted import ScriptedPolicy
 from crest_train.policies.zero import ZeroPolicy
+from crest_train.states.candidates import build_candidates, subset_hash, verify
+from crest_train.states.perturbations import make_perturbation
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,6 @@ import pytest
 import torch
 
 from crest_train.audit.auditor import AuditPlan, audit_jobs
-from crest_train.audit.candidates import build_candidates
 from crest_train.audit.executor import (
     EXECUTORS,
     EnvPool,
@@ -35,6 +34,7 @@ from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
 from crest_train.envs.experts import make_expert
 from crest_train.policies import make_policy
 from crest_train.policies.bc import train_bc
+from crest_train.states.candidates import build_candidates
 
 torch.set_num_threads(1)
 

@@ -3,8 +3,11 @@
 import numpy as np
 import pytest
 
-from crest_train.audit.candidates import Candidate, build_candidates, verify
-from crest_train.audit.injection import (
+from crest_train.datasets.generate import generate_demos
+from crest_train.envs import make_env
+from crest_train.envs.experts import make_expert
+from crest_train.states.candidates import Candidate, build_candidates, verify
+from crest_train.states.injection import (
     CONSTRUCTIONS,
     build_candidates_by,
     build_candidates_with,
@@ -14,10 +17,7 @@ from crest_train.audit.injection import (
     repaired_without,
     replay_prefix,
 )
-from crest_train.audit.measure_injection import main
-from crest_train.datasets.generate import generate_demos
-from crest_train.envs import make_env
-from crest_train.envs.experts import make_expert
+from scripts.measure_injection import main
 
 PHASES = [0.25, 0.75]
 # Measured (experiments/injection_validity.md, 30 states per task): repaired vs replayed qpos,

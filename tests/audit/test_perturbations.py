@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from crest_train.audit.fidelity import FIDELITY_KEYS, capture, measure_change, no_change
-from crest_train.audit.perturbations import controller_realized as cr_module
-from crest_train.audit.perturbations import known_perturbations, make_perturbation
 from crest_train.envs import make_env
 from crest_train.envs.experts import make_expert
+from crest_train.states.fidelity import FIDELITY_KEYS, capture, measure_change, no_change
+from crest_train.states.perturbations import controller_realized as cr_module
+from crest_train.states.perturbations import known_perturbations, make_perturbation
 
 FAMILIES = ("action_noise", "controller_realized", "object_xy", "robot_joint", "start")
 INJECTIONS = ("robot_joint", "object_xy", "start")  # direct qpos writes: sigma 0 is a no-op

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from crest_train.app import read_checked_demos
-from crest_train.config import InputError
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
+from crest_train.errors import InputError
 
 pytest.importorskip("libero", reason="LIBERO is not installed (uv sync --extra libero)")
 

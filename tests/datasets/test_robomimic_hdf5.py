@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from crest_train.datasets.generate import bc_arrays, generate_demos
-from crest_train.datasets.replay import replay_demo
 from crest_train.datasets.robomimic_hdf5 import (
     demo_names,
     read_demo,
@@ -19,6 +18,7 @@ from crest_train.envs import make_env
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
 from crest_train.envs.experts import make_expert
 from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.states.replay import replay_demo
 
 
 @pytest.fixture(scope="module")

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from crest_train.audit.candidates import build_candidates
-from crest_train.audit.perturbations.robot_joint import robot_joint
 from crest_train.datasets.generate import record_expert_demo
 from crest_train.envs.experts import make_expert
-from crest_train.envs.experts.corrective import DemoTrackingExpert
+from crest_train.states.candidates import build_candidates
+from crest_train.states.corrective import DemoTrackingExpert
+from crest_train.states.perturbations.robot_joint import robot_joint
 
 
 @pytest.fixture(scope="module")

@@ -15,10 +15,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 import crest_train
-from crest_train.audit.stats import row_task, state_task
 from crest_train.config import register_configs, to_config
 from crest_train.datasets import cache
 from crest_train.envs.tasks import SUITES, task_for_env_args
+from crest_train.states.ids import row_task, state_task
 
 CONF = Path(crest_train.__file__).parent / "conf"
 register_configs()

@@ -93,8 +93,8 @@ def test_grasp_turns_and_shifts_the_hand_clear_of_a_tall_neighbour():
 @pytest.mark.parametrize("task", BASKET_TASKS)
 def test_expert_succeeds_from_an_official_start(task):
     pytest.importorskip("libero", reason=SKIP_REASON)
-    from crest_train.envs.experts.measure_libero import run_episode
     from crest_train.envs.registry import make_env
+    from scripts.measure_libero import run_episode
 
     env = make_env(task)
     try:
@@ -112,8 +112,8 @@ def test_expert_succeeds_from_an_official_start(task):
 def test_expert_rate_over_the_50_official_starts(task):
     """The rate recorded in experiments/experts.md (``measure_libero --starts 50``)."""
     pytest.importorskip("libero", reason=SKIP_REASON)
-    from crest_train.envs.experts.measure_libero import run_episode
     from crest_train.envs.registry import make_env
+    from scripts.measure_libero import run_episode
 
     env = make_env(task)
     try:

@@ -5,10 +5,10 @@ import pytest
 import crest_train.envs  # noqa: F401  (registers the gymnasium ids)
 from crest_train.envs import make_env
 from crest_train.envs.experts import EXPERTS, has_expert, make_expert
-from crest_train.envs.experts.measure import main, run_episode
 from crest_train.envs.gym_env import GYM_IDS
 from crest_train.envs.registry import TASKS, resolve_task
 from crest_train.envs.tasks import SUITES, TASK_SPECS, known_suites
+from scripts.measure_experts import main, run_episode
 
 NEW_TASKS = ["stack", "pick_place_can", "door"]
 OBS_DIMS = {"stack": 23, "pick_place_can": 14, "door": 14}

@@ -42,7 +42,7 @@ def known_perturbations() -> list[str]:
     return sorted(_FAMILIES)
 
 
-from crest_train.audit.perturbations import (  # noqa: E402,F401  (registers)
+from crest_train.states.perturbations import (  # noqa: E402,F401  (registers)
     action_noise,
     controller_realized,
     object_xy,

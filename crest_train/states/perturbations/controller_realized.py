@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from crest_train.audit.fidelity import capture, measure_change
-from crest_train.audit.perturbations import register_perturbation
 from crest_train.envs.base import SimEnv
 from crest_train.envs.experts.common import servo
+from crest_train.states.fidelity import capture, measure_change
+from crest_train.states.perturbations import register_perturbation
 
 HANDOFF_STEPS = 10
 """K: OSC delta steps spent realizing the target (the paper's K = 10)."""

@@ -1,6 +1,6 @@
 """Recovery of the demo-tracking corrective expert from joint-perturbed mid-task states.
 
-Run ``python -m crest_train.envs.experts.measure_corrective --tasks lift stack pick_place_can
+Run ``python -m scripts.measure_corrective --tasks lift stack pick_place_can
 door --demos 5 --sigma 0.03 --seeds 2``. Per task: scripted demos from seeds 0.. (
 ``generate_demos``), prefix-replay candidates at phases {0.25, 0.5, 0.75}, candidates whose
 zero-action control already fires the predicate dropped, then ``robot_joint`` noise of std
@@ -19,12 +19,12 @@ from collections import defaultdict
 
 import numpy as np
 
-from crest_train.audit.candidates import build_candidates, suffix_succeeds
-from crest_train.audit.perturbations.robot_joint import robot_joint
 from crest_train.datasets.generate import generate_demos
 from crest_train.envs.experts import make_expert
-from crest_train.envs.experts.corrective import DemoTrackingExpert, TrackingParams
 from crest_train.envs.registry import make_env
+from crest_train.states.candidates import build_candidates, suffix_succeeds
+from crest_train.states.corrective import DemoTrackingExpert, TrackingParams
+from crest_train.states.perturbations.robot_joint import robot_joint
 
 METHODS = ("corrective", "scripted", "open_loop")
 BUFFER = 40

@@ -1,6 +1,6 @@
 """Success rates and episode lengths of the scripted experts under executed-action noise.
 
-Run ``python -m crest_train.envs.experts.measure --tasks lift stack pick_place_can door
+Run ``python -m scripts.measure_experts --tasks lift stack pick_place_can door
 --seeds 50 --noise 0 0.1 0.2 0.3``: prints a markdown table (success rate, mean steps per
 episode, simulated ms per step) per task and noise level. Noise is Gaussian, added to the six
 arm dims of the executed action (the gripper stays clean), drawn from

@@ -1,6 +1,6 @@
 """Success, episode length and state diversity of the varied vs the default scripted experts.
 
-Run ``python -m crest_train.envs.experts.measure_variation --tasks lift stack pick_place_can
+Run ``python -m scripts.measure_variation --tasks lift stack pick_place_can
 door --seeds 50``: per task, the default expert (``make_expert(task)``) and the varied one
 (``make_varied_expert(task, seed)``, ``default_variation(task)`` with any flags' overrides)
 from ``env.reset(seed)``, seeds 0..N-1, clean and at each ``--noise`` std (measure.py's

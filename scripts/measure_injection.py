@@ -7,7 +7,7 @@ control, ``candidates.verify``) and compare each constructed state with the repl
 (``injection.closeness``: max-abs qpos difference after 1 and 20 demo actions). Prints one
 markdown table per task and a total::
 
-    python -m crest_train.audit.measure_injection --tasks lift door --demos 10
+    python -m scripts.measure_injection --tasks lift door --demos 10
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
-from crest_train.audit.candidates import verify
-from crest_train.audit.injection import (
+from crest_train.states.candidates import verify
+from crest_train.states.injection import (
     CLOSENESS_STEPS,
     CONSTRUCTIONS,
     REPAIRS,
@@ -194,7 +194,7 @@ def format_totals(rows: Sequence[ConstructionRow]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point: print the per-task tables and the totals (markdown)."""
     p = argparse.ArgumentParser(
-        prog="python -m crest_train.audit.measure_injection",
+        prog="python -m scripts.measure_injection",
         description="Validity of direct-injection CREST candidates vs prefix replay.",
     )
     p.add_argument("--tasks", nargs="+", default=["lift"], help="registered task names")
@@ -221,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     stamp = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     print(f"# direct injection vs prefix replay ({stamp})\n")
     words = sys.argv[1:] if argv is None else argv
-    print(f"`{' '.join(['python -m crest_train.audit.measure_injection', *words])}`\n")
+    print(f"`{' '.join(['python -m scripts.measure_injection', *words])}`\n")
     all_rows = []
     for task in tqdm(args.tasks, desc="tasks", disable=args.no_progress):
         t0 = time.perf_counter()

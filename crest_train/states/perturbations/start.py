@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from crest_train.audit.perturbations import register_perturbation
-from crest_train.audit.perturbations.robot_joint import perturb_arm_joints
 from crest_train.envs.base import SimEnv
+from crest_train.states.perturbations import register_perturbation
+from crest_train.states.perturbations.robot_joint import perturb_arm_joints
 
 
 @register_perturbation("start")
@@ -24,7 +24,7 @@ def start(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, floa
         rng: the noise source (seeded by the caller, seed recorded in the row).
 
     Returns:
-        The fidelity measurements (``crest_train.audit.fidelity.measure_change``), among them
+        The fidelity measurements (``crest_train.states.fidelity.measure_change``), among them
         ``qpos_l2`` (rad) and ``eef_shift`` (m).
     """
     return perturb_arm_joints(env, sigma, rng)

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from crest_train.audit.fidelity import capture, measure_change
-from crest_train.audit.perturbations import register_perturbation
 from crest_train.envs.base import SimEnv
 from crest_train.envs.experts import make_expert
+from crest_train.states.fidelity import capture, measure_change
+from crest_train.states.perturbations import register_perturbation
 
 ARM_DIMS = 6
 """Action dims perturbed: the OSC_POSE delta (dx, dy, dz, droll, dpitch, dyaw)."""

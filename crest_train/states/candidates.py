@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
-from crest_train.datasets.replay import start_demo
-from crest_train.datasets.robomimic_hdf5 import Demo
 from crest_train.envs.base import SimEnv, SimState
+from crest_train.states.demo import Demo
+from crest_train.states.replay import start_demo
 
 
 @dataclass(frozen=True)

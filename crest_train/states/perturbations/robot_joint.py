@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from crest_train.audit.fidelity import capture, measure_change
-from crest_train.audit.perturbations import register_perturbation
 from crest_train.envs.base import SimEnv
+from crest_train.states.fidelity import capture, measure_change
+from crest_train.states.perturbations import register_perturbation
 
 
 def perturb_arm_joints(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
@@ -50,7 +50,7 @@ def robot_joint(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str
         rng: the noise source (seeded by the caller, seed recorded in the row).
 
     Returns:
-        The fidelity measurements (``crest_train.audit.fidelity.measure_change``), among them
+        The fidelity measurements (``crest_train.states.fidelity.measure_change``), among them
         ``qpos_l2`` (L2 of the arm-qpos change, rad) and ``eef_shift`` (end-effector
         displacement, m).
     """

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from crest_train.audit.fidelity import capture, measure_change
-from crest_train.audit.perturbations import register_perturbation
 from crest_train.envs.base import SimEnv
+from crest_train.states.fidelity import capture, measure_change
+from crest_train.states.perturbations import register_perturbation
 
 
 def object_xy_addresses(env: SimEnv) -> np.ndarray:
@@ -54,7 +54,7 @@ def object_xy(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, 
 
     Returns:
         ``object_xy_l2`` (L2 of all objects' x, y offsets together, m) and the fidelity
-        measurements (``crest_train.audit.fidelity.measure_change``; ``qpos_l2`` is the arm's,
+        measurements (``crest_train.states.fidelity.measure_change``; ``qpos_l2`` is the arm's,
         zero here, the object shift shows in ``other_qpos_l2``).
 
     Raises:

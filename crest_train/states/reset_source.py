@@ -22,11 +22,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from crest_train.audit.candidates import Candidate
-from crest_train.audit.perturbations import make_perturbation
-from crest_train.audit.seeds import stable_seed
-from crest_train.audit.stats import row_task
 from crest_train.envs.base import SimEnv
+from crest_train.states.candidates import Candidate
+from crest_train.states.ids import row_task
+from crest_train.states.perturbations import make_perturbation
+from crest_train.states.seeds import stable_seed
 
 # ---------------------------------------------------------------------------------------------
 # sigma distributions

@@ -51,10 +51,10 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
-from crest_train.audit.candidates import Candidate, build_candidates
-from crest_train.datasets.replay import start_demo
-from crest_train.datasets.robomimic_hdf5 import Demo
 from crest_train.envs.base import SimEnv, SimState
+from crest_train.states.candidates import Candidate, build_candidates
+from crest_train.states.demo import Demo
+from crest_train.states.replay import start_demo
 
 REPAIRS = ("placement", "nullspace", "goal", "gripper")
 """What ``inject_repaired`` reconstructs on top of stock injection (all by default)."""

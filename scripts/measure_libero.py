@@ -1,6 +1,6 @@
 """Success of the LIBERO scripted experts from the official initial states.
 
-Run ``python -m crest_train.envs.experts.measure_libero --starts 20``: per task, episodes from
+Run ``python -m scripts.measure_libero --starts 20``: per task, episodes from
 ``env.reset(official_seed(k))`` (official initial state ``k`` plus OFT's 10 settle steps), ``k`` in
 ``0..starts-1``, the task's default expert acting until the object(s) are released in place
 or the suite's OFT step limit (the env's horizon: 280 for libero_object, 520 for libero_10).
