@@ -58,14 +58,14 @@ torch.set_num_threads(1)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from crest_train.app import verified_set  # noqa: E402
 from crest_train.audit.auditor import AuditPlan, audit_jobs  # noqa: E402
 from crest_train.audit.executor import make_env_pool  # noqa: E402
 from crest_train.audit.rollout import Job, LocalEnvs, model_lanes, run_batch, run_jobs  # noqa: E402
 from crest_train.datasets.generate import bc_arrays, generate_demos  # noqa: E402
-from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env  # noqa: E402
-from crest_train.envs.experts import make_expert  # noqa: E402
+from crest_train.envs import ENV_STATE_KEY, STATE_KEY  # noqa: E402
 from crest_train.states.candidates import build_candidates, subset_hash  # noqa: E402
+from crest_train.states.verified import verified_set  # noqa: E402
+from crest_train.tasks import make_env, make_expert  # noqa: E402
 
 TASK = "lift"
 PHASES = (0.5, 0.75)
@@ -202,7 +202,7 @@ class ReplayingEnv:
 # --------------------------------------------------------------------------- setup
 def setup(size: dict) -> dict:
     """Demos, a briefly trained crest_mlp, the verified late-phase states and the jobs."""
-    from crest_train.policies import make_policy
+    from crest_train.policies import POLICIES
     from crest_train.policies.bc import train_bc
 
     make = functools.partial(make_env, TASK)
@@ -216,7 +216,7 @@ def setup(size: dict) -> dict:
     t_demos = time.perf_counter() - t0
     t0 = time.perf_counter()
     data = bc_arrays(train_demos, (STATE_KEY, ENV_STATE_KEY))
-    policy = make_policy("crest_mlp", data=data, seed=0)
+    policy = POLICIES.make("crest_mlp", data=data, seed=0)
     train_bc(policy, data, steps=size["bc_steps"], batch_size=64, progress=False)
     t_train = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from crest_train.envs import make_env
+from crest_train.tasks import make_env
 
 
 def _actions(n: int, seed: int = 0) -> np.ndarray:

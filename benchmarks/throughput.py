@@ -48,8 +48,8 @@ from crest_train.audit.auditor import official_start_jobs  # noqa: E402
 from crest_train.audit.executor import make_env_pool  # noqa: E402
 from crest_train.audit.rollout import run_jobs, stack_obs  # noqa: E402
 from crest_train.datasets.generate import bc_arrays, generate_demos  # noqa: E402
-from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env  # noqa: E402
-from crest_train.envs.experts import make_expert  # noqa: E402
+from crest_train.envs import ENV_STATE_KEY, STATE_KEY  # noqa: E402
+from crest_train.tasks import make_env, make_expert  # noqa: E402
 
 BUILTIN_TASKS = ("lift", "stack", "pick_place_can", "door")
 LIBERO_TASKS = ("libero_object/0", "libero_10/0")
@@ -368,10 +368,10 @@ def main(argv: list[str] | None = None) -> int:
 
     costs = [step_cost(task, size["rounds"], size["steps"]) for task in args.tasks]
     build = state_building(size["demos"], size["build_reps"])
-    from crest_train.policies import make_policy
+    from crest_train.policies import POLICIES
 
     data = bc_arrays(build["demos"], (STATE_KEY, ENV_STATE_KEY))
-    policy = make_policy("crest_mlp", data=data, seed=0)
+    policy = POLICIES.make("crest_mlp", data=data, seed=0)
     pool = pools(
         policy,
         size["pool_envs"],

@@ -7,7 +7,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
-from crest_train.config import register_configs
+from crest_train.plugins import register_configs
 
 register_configs()
 

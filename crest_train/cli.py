@@ -11,10 +11,10 @@ from omegaconf import DictConfig
 
 def validated(cfg: DictConfig):
     """The composed config as typed objects; a bad value exits with a one-line error."""
-    from crest_train.config import to_config
+    from crest_train.plugins import validated as check
 
     try:
-        return to_config(cfg)
+        return check(cfg)
     except ValueError as exc:
         msg = str(exc).splitlines()[0]
         print(f"crest_train: {msg}", file=sys.stderr)

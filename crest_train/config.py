@@ -2,7 +2,11 @@
 
 Values are checked in ``__post_init__``, which runs when the composed config is turned into
 objects (``OmegaConf.to_object``) before anything else: a bad value fails at composition with
-the field's name.
+the field's name. This module imports nothing of the library: names that a registry knows (tasks,
+policies, perturbation families, algos) are checked against the registries by
+``crest_train.plugins.check_plugins``, and each algorithm's own config dataclass (a subclass of
+:class:`AlgoConfig`) lives beside the algorithm and is stored in the ConfigStore as
+``algo/<name>_schema`` by :func:`register_configs`.
 """
 
 from __future__ import annotations
@@ -12,13 +16,15 @@ from dataclasses import dataclass, field
 from hydra.core.config_store import ConfigStore
 
 
-def _check(cond: bool, field_name: str, msg: str) -> None:
+def check(cond: bool, field_name: str, msg: str) -> None:
+    """Raise ``ValueError("config error: <field_name>: <msg>")`` unless ``cond``."""
     if not cond:
         raise ValueError(f"config error: {field_name}: {msg}")
 
 
-def _check_name(group: str, name: str, known: list[str]) -> None:
-    _check(name in known, f"{group}", f"unknown {group} '{name}'; known: {', '.join(known)}")
+def check_name(group: str, name: str, known: list[str]) -> None:
+    """A config error unless ``name`` is one of ``known`` (the message lists them)."""
+    check(name in known, f"{group}", f"unknown {group} '{name}'; known: {', '.join(known)}")
 
 
 @dataclass
@@ -39,24 +45,8 @@ class TaskConfig:
     robosuite's own substep loop (the stock path)."""
 
     def __post_init__(self) -> None:
-        from crest_train.envs import known_tasks
-        from crest_train.envs.registry import resolve_task
-        from crest_train.envs.tasks import known_suites
-
-        known = known_tasks() + known_suites()
-        _check(
-            self.name in known or resolve_task(self.name) is not None,  # LIBERO: lazily
-            "task",
-            f"unknown task '{self.name}'; known: {', '.join(known)}, libero_<suite>/<i>",
-        )
-        _check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
-
-    @property
-    def tasks(self) -> tuple[str, ...]:
-        """The task names this config runs (one, or a suite's)."""
-        from crest_train.envs.tasks import SUITES
-
-        return SUITES.get(self.name, (self.name,))
+        check(bool(self.name), "task", "must name a task or a suite")
+        check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
 
 
 @dataclass
@@ -80,12 +70,12 @@ class DemoConfig:
     always gets its own copy."""
 
     def __post_init__(self) -> None:
-        _check(self.n_train >= 1, "demos.n_train", f"must be >= 1, got {self.n_train}")
-        _check(self.n_audit >= 1, "demos.n_audit", f"must be >= 1, got {self.n_audit}")
+        check(self.n_train >= 1, "demos.n_train", f"must be >= 1, got {self.n_train}")
+        check(self.n_audit >= 1, "demos.n_audit", f"must be >= 1, got {self.n_audit}")
         if self.path is not None:
             from pathlib import Path
 
-            _check(Path(self.path).is_file(), "demos.path", f"no file at '{self.path}'")
+            check(Path(self.path).is_file(), "demos.path", f"no file at '{self.path}'")
 
 
 @dataclass
@@ -116,31 +106,21 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         from pathlib import Path
 
-        from crest_train.policies import known_policies
-
-        _check_name("policy", self.type, known_policies())
-        _check(self.bc_steps >= 1, "policy.bc_steps", f"must be >= 1, got {self.bc_steps}")
-        _check(self.batch_size >= 1, "policy.batch_size", f"must be >= 1, got {self.batch_size}")
+        check(self.bc_steps >= 1, "policy.bc_steps", f"must be >= 1, got {self.bc_steps}")
+        check(self.batch_size >= 1, "policy.batch_size", f"must be >= 1, got {self.batch_size}")
         if self.checkpoint is not None and "%task%" not in self.checkpoint:
-            _check(
+            check(
                 Path(self.checkpoint).is_dir(),
                 "policy.checkpoint",
                 f"no checkpoint directory at '{self.checkpoint}'",
             )
         if self.type in ("remote", "openvla_oft_remote"):
-            _check(bool(self.url), "policy.url", f"policy '{self.type}' needs policy.url")
+            check(bool(self.url), "policy.url", f"policy '{self.type}' needs policy.url")
 
     def checkpoint_for(self, task: str) -> str:
         """The checkpoint directory of ``task`` (``%task%`` in ``checkpoint`` is replaced)."""
         assert self.checkpoint is not None
         return self.checkpoint.replace("%task%", task)
-
-    @property
-    def trainable(self) -> bool:
-        """Whether BC / fine-tuning stages can train this policy."""
-        from crest_train.policies import trainable_policies
-
-        return self.type in trainable_policies()
 
 
 @dataclass
@@ -190,50 +170,44 @@ class AuditConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from crest_train.states.perturbations import known_perturbations
-
-        _check_name("audit.family", self.family, known_perturbations())
-        from crest_train.states.injection import CONSTRUCTIONS
-
-        _check_name("audit.construction", self.construction, sorted(CONSTRUCTIONS))
-        _check(bool(self.phases), "audit.phases", "must not be empty")
-        _check(
+        check(bool(self.phases), "audit.phases", "must not be empty")
+        check(
             all(0 <= p < 1 for p in self.phases),
             "audit.phases",
             f"need 0 <= tau < 1, got {list(self.phases)}",
         )
-        _check(
+        check(
             all(s > 0 for s in self.sigmas),
             "audit.sigmas",
             f"must be > 0 (0 is always added), got {list(self.sigmas)}",
         )
-        _check(
+        check(
             any(abs(s - self.auc_upper) < 1e-12 for s in self.sigmas),
             "audit.sigmas",
             f"must contain audit.auc_upper={self.auc_upper} for the AUC, got {list(self.sigmas)}",
         )
-        _check(self.n_seeds >= 1, "audit.n_seeds", f"must be >= 1, got {self.n_seeds}")
+        check(self.n_seeds >= 1, "audit.n_seeds", f"must be >= 1, got {self.n_seeds}")
         known_oracles = ["oracle_suffix", "oracle_tracking"]
         for o in self.oracles:
-            _check_name("audit.oracles", o, known_oracles)
-        _check(
+            check_name("audit.oracles", o, known_oracles)
+        check(
             all(s > 0 for s in self.start_sigmas),
             "audit.start_sigmas",
             f"must be > 0 (the unperturbed start always runs), got {list(self.start_sigmas)}",
         )
-        _check(
+        check(
             self.buffer_steps >= 0, "audit.buffer_steps", f"must be >= 0, got {self.buffer_steps}"
         )
-        _check(
+        check(
             self.official_starts >= 0,
             "audit.official_starts",
             f"must be >= 0, got {self.official_starts}",
         )
-        _check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
-        _check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
-        _check_name("audit.executor", self.executor, ["process", "ray", "serial"])
-        _check(self.n_workers >= 1, "audit.n_workers", f"must be >= 1, got {self.n_workers}")
-        _check(
+        check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
+        check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
+        check_name("audit.executor", self.executor, ["process", "ray", "serial"])
+        check(self.n_workers >= 1, "audit.n_workers", f"must be >= 1, got {self.n_workers}")
+        check(
             self.horizon_mode in ("remaining", "full"),
             "audit.horizon_mode",
             f"must be remaining or full, got '{self.horizon_mode}'",
@@ -242,7 +216,12 @@ class AuditConfig:
 
 @dataclass
 class AlgoConfig:
-    """A training stage; fields not used by an algo are ignored by it."""
+    """The fields every training stage shares; each algorithm subclasses it beside its code.
+
+    ``crest_train.algos.<name>`` declares ``<Name>Config(AlgoConfig)`` with the algorithm's
+    own fields and validation (DART's ``action_noise``, DAgger's ``beta``, residual RL's PPO
+    settings); the ``algo`` config group picks it (``algo=dagger``).
+    """
 
     name: str = "dart"
     n_episodes: int = 200
@@ -259,7 +238,6 @@ class AlgoConfig:
     ``fragility_floor`` + failure rate at sigma > 0 (instead of cycling the states in order)."""
     fragility_floor: float = 0.1
     """Weight every reset state keeps under ``fragility_weighted`` (> 0)."""
-    action_noise: float = 0.1
     buffer_steps: int = 40
     finetune_steps: int = 2000
     batch_size: int = 256
@@ -274,103 +252,79 @@ class AlgoConfig:
     label_budget: int = 0
     """Expert labels a stage may collect (0: ``n_episodes`` decides); equal budgets make
     algos comparable."""
-    beta: float = 1.0
-    """DAgger: probability that the expert's action is executed in round 1."""
-    beta_decay: float = 0.5
-    """DAgger: beta of round i is ``beta * beta_decay ** (i - 1)``."""
-    rl_frames: int = 4000
-    """residual_rl: env steps (frames) PPO collects in the stage (rounded up to whole batches)."""
-    rl_frames_per_batch: int = 400
-    """residual_rl: frames per collected batch (one GAE + PPO update and curriculum check)."""
-    ppo_epochs: int = 4
-    """residual_rl: passes of minibatch PPO updates over each collected batch."""
-    ppo_minibatch: int = 100
-    """residual_rl: frames per PPO minibatch (one optimizer step each)."""
-    rl_lr: float = 3e-4
-    """residual_rl: Adam learning rate of the residual actor and its value net."""
-    residual_scale: float = 0.2
-    """residual_rl: executed action = clip(base + residual_scale * residual, -1, 1)."""
-    curriculum_threshold: float = 0.8
-    """residual_rl: success rate of a batch's episodes at the current sigma that moves the
-    curriculum to the next larger of ``reset_sigmas``."""
 
     def __post_init__(self) -> None:
-        from crest_train.algos import known_algos
-        from crest_train.states.perturbations import known_perturbations
-
-        _check_name("algo", self.name, known_algos())
-        _check_name("algo.reset_family", self.reset_family, known_perturbations())
-        _check(self.n_episodes >= 1, "algo.n_episodes", f"must be >= 1, got {self.n_episodes}")
-        _check(
+        check(self.n_episodes >= 1, "algo.n_episodes", f"must be >= 1, got {self.n_episodes}")
+        check(
             bool(self.reset_sigmas) and all(s >= 0 for s in self.reset_sigmas),
             "algo.reset_sigmas",
             f"must be non-empty and >= 0, got {list(self.reset_sigmas)}",
         )
-        from crest_train.states.reset_source import known_sigma_dists
-
-        _check_name("algo.reset_sigma_dist", self.reset_sigma_dist, known_sigma_dists())
         rng = list(self.reset_sigma_range)
-        _check(
+        check(
             len(rng) == 2 and 0 <= rng[0] <= rng[1],
             "algo.reset_sigma_range",
             f"must be [low, high] with 0 <= low <= high, got {rng}",
         )
-        _check(
+        check(
             self.reset_sigma_dist != "log_uniform" or rng[0] > 0,
             "algo.reset_sigma_range",
             f"log_uniform needs low > 0, got {rng}",
         )
-        _check(
-            self.fragility_floor > 0,
-            "algo.fragility_floor",
-            f"must be > 0, got {self.fragility_floor}",
-        )
-        _check(
-            self.action_noise >= 0, "algo.action_noise", f"must be >= 0, got {self.action_noise}"
-        )
-        _check(
+        _positive(self, "fragility_floor", "algo")
+        check(
             self.finetune_steps >= 1,
             "algo.finetune_steps",
             f"must be >= 1, got {self.finetune_steps}",
         )
-        _check(
-            self.resets in ("crest", "initial_states"),
-            "algo.resets",
-            f"must be crest or initial_states, got '{self.resets}'",
-        )
-        _check(
-            self.expert in ("scripted", "corrective"),
-            "algo.expert",
-            f"must be scripted or corrective, got '{self.expert}'",
-        )
-        _check(
-            self.expert == "scripted" or self.name != "bc",
-            "algo.expert",
-            "bc records fresh demos from new starts: it needs the scripted expert",
-        )
-        _check(
-            self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}"
-        )
-        _check(0 <= self.beta <= 1, "algo.beta", f"is a probability, got {self.beta}")
-        _check(
-            0 <= self.beta_decay <= 1,
-            "algo.beta_decay",
-            f"must be in [0, 1], got {self.beta_decay}",
-        )
-        for name in ("rl_frames", "rl_frames_per_batch", "ppo_epochs", "ppo_minibatch"):
-            value = getattr(self, name)
-            _check(value >= 1, f"algo.{name}", f"must be >= 1, got {value}")
-        _check(self.rl_lr > 0, "algo.rl_lr", f"must be > 0, got {self.rl_lr}")
-        _check(
-            self.residual_scale > 0,
-            "algo.residual_scale",
-            f"must be > 0, got {self.residual_scale}",
-        )
-        _check(
-            0 <= self.curriculum_threshold <= 1,
-            "algo.curriculum_threshold",
-            f"must be in [0, 1], got {self.curriculum_threshold}",
-        )
+        check_choice("algo.resets", self.resets, RESETS)
+        check_choice("algo.expert", self.expert, ("scripted", "corrective"))
+        check(self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}")
+
+
+RESETS = ("crest", "initial_states")
+"""Reset sources of a stage: verified mid-task train states, or the train demos' starts."""
+
+
+def check_choice(field_name: str, value: str, choices: tuple[str, ...]) -> None:
+    """A config error unless ``value`` is one of ``choices`` (the message lists them)."""
+    check(
+        value in choices,
+        field_name,
+        f"must be {', '.join(choices[:-1])} or {choices[-1]}, got '{value}'",
+    )
+
+
+def _positive(obj, name: str, prefix: str) -> None:
+    value = getattr(obj, name)
+    check(value > 0, f"{prefix}.{name}", f"must be > 0, got {value}")
+
+
+def non_negative(obj, name: str, prefix: str = "algo") -> None:
+    """A config error unless the field ``name`` of ``obj`` is >= 0."""
+    value = getattr(obj, name)
+    check(value >= 0, f"{prefix}.{name}", f"must be >= 0, got {value}")
+
+
+@dataclass
+class ArmConfig:
+    """One chain of a comparison: an algorithm and where its episodes start.
+
+    ``name`` (the stages' names: ``1_<name>``) defaults to ``algo``, with ``_twin`` added for
+    ``resets: initial_states``. ``overrides`` sets fields of the arm's own algo config (e.g.
+    ``{rl_frames: 3000}`` for ``residual_rl``); the fields every algo shares come from
+    ``algo``, so budgets are shared.
+    """
+
+    algo: str = "dart"
+    resets: str = "crest"
+    name: str = ""
+    overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_choice("arms.resets", self.resets, RESETS)
+        if not self.name:
+            self.name = self.algo + ("_twin" if self.resets == "initial_states" else "")
 
 
 @dataclass
@@ -381,15 +335,11 @@ class WandbConfig:
     project: str = "crest_train"
 
     def __post_init__(self) -> None:
-        _check(
+        check(
             self.mode in ("offline", "online", "disabled"),
             "wandb.mode",
             f"must be offline, online or disabled, got '{self.mode}'",
         )
-
-
-TWIN_SUFFIX = "_twin"
-"""An arm named ``<algo>_twin`` is ``<algo>`` with ``resets=initial_states``."""
 
 
 @dataclass
@@ -403,80 +353,34 @@ class Config:
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     wandb: WandbConfig = field(default_factory=WandbConfig)
     stages: int = 1
-    arms: list[str] = field(default_factory=list)
+    arms: list[ArmConfig] = field(default_factory=list)
     """Branch several interventions from the same base checkpoint and audit set: each arm is
-    an algo name (``dart``; CREST resets) or ``<algo>_twin`` (the same algo with
-    ``resets=initial_states``), trained with ``algo``'s fields (budgets shared) for ``stages``
-    rounds as its own chain ``1_<arm>``, ``2_<arm>``, ... Empty: one chain of ``algo``."""
+    ``{algo: <name>, resets: crest | initial_states}`` (``initial_states``: the arm's twin),
+    trained with ``algo``'s shared fields (budgets shared) for ``stages`` rounds as its own
+    chain ``1_<arm>``, ``2_<arm>``, ... Empty: one chain of ``algo``."""
     seed: int = 0
     progress: bool = True
     name: str = "run"
 
     def __post_init__(self) -> None:
-        from pathlib import Path
-
-        _check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
-        from crest_train.algos import known_algos
-
-        for arm in self.arms:
-            _check_name("arms", arm.removesuffix(TWIN_SUFFIX), known_algos())
-        _check(len(set(self.arms)) == len(self.arms), "arms", f"repeated arm in {self.arms}")
-        tasks = self.task.tasks
-        _check(
-            self.demos.path is None or len(tasks) == 1,
-            "demos.path",
-            f"one demo file cannot serve the suite '{self.task.name}'; pick one task",
-        )
-        ckpt = self.policy.checkpoint
-        if ckpt is not None:
-            _check(
-                len(tasks) == 1 or "%task%" in ckpt,
-                "policy.checkpoint",
-                "a suite needs one checkpoint per task: put %task% in the path",
-            )
-            for t in tasks:
-                path = self.policy.checkpoint_for(t)
-                _check(Path(path).is_dir(), "policy.checkpoint", f"no checkpoint at '{path}'")
-        _check(
+        check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+        names = [arm.name for arm in self.arms]
+        check(len(set(names)) == len(names), "arms", f"repeated arm in {names}")
+        check(
             self.policy.type != "expert" or self.audit.executor == "serial",
             "audit.executor",
             f"policy 'expert' reads the envs it acts in: use audit.executor=serial, not "
             f"'{self.audit.executor}'",
         )
-        _check(
-            self.stages == 0 or self.policy.trainable,
-            "stages",
-            f"policy '{self.policy.type}' cannot be trained; use stages=0 (audit only)",
-        )
-        _check(
-            not self.arms or self.policy.trainable,
-            "arms",
-            f"policy '{self.policy.type}' cannot be trained; arms need a LeRobot policy",
-        )
-        _check(
-            self.audit.executor == "serial" or self.policy.type != "expert",
-            "audit.executor",
-            "policy 'expert' reads the env's state: it needs audit.executor=serial",
-        )
 
 
-def arm_algos(cfg: Config) -> dict[str, AlgoConfig]:
-    """The run's chains: arm name -> its algo config (``algo`` with name / resets replaced)."""
-    from dataclasses import replace
+def register_configs(algo_schemas: dict[str, type] | None = None) -> None:
+    """Store the schema so YAML files in conf/ are validated against it.
 
-    if not cfg.arms:
-        twin = TWIN_SUFFIX if cfg.algo.resets == "initial_states" else ""
-        return {cfg.algo.name + twin: cfg.algo}
-    out = {}
-    for arm in cfg.arms:
-        algo = arm.removesuffix(TWIN_SUFFIX)
-        resets = "initial_states" if arm.endswith(TWIN_SUFFIX) else "crest"
-        out[arm] = replace(cfg.algo, name=algo, resets=resets)
-    return out
-
-
-def register_configs() -> None:
-    """Store the schema so YAML files in conf/ are validated against it."""
+    Args:
+        algo_schemas: algo name -> its config dataclass, stored as ``algo/<name>_schema``
+            (``crest_train.plugins.algo_schemas()``); the base ``algo/algo_schema`` always.
+    """
     cs = ConfigStore.instance()
     cs.store(name="crest_schema", node=Config)
     for group, node in (
@@ -486,18 +390,30 @@ def register_configs() -> None:
         ("algo", AlgoConfig),
     ):
         cs.store(group=group, name=f"{group}_schema", node=node)
+    for name, node in (algo_schemas or {}).items():
+        cs.store(group="algo", name=f"{name}_schema", node=node)
 
 
 def _unknown_fields(node, cls, prefix: str) -> None:
-    """Raise on keys that the dataclass ``cls`` does not declare (OmegaConf drops them)."""
+    """Raise on keys that the dataclass ``cls`` does not declare (OmegaConf drops them).
+
+    A node composed from a subclass schema (``algo/dagger_schema``) is checked against its
+    own class, not the field's declared base.
+    """
     import dataclasses
     import typing
 
+    from omegaconf import DictConfig, OmegaConf
+
+    if isinstance(node, DictConfig):
+        own = OmegaConf.get_type(node)
+        if dataclasses.is_dataclass(own) and issubclass(own, cls):
+            cls = own
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     for key in node:
         path = f"{prefix}{key}"
-        _check(key in names, path, f"unknown field; known: {', '.join(sorted(names))}")
+        check(key in names, path, f"unknown field; known: {', '.join(sorted(names))}")
         sub = hints[key]
         if dataclasses.is_dataclass(sub):
             _unknown_fields(node[key], sub, f"{path}.")

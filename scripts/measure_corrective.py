@@ -20,11 +20,10 @@ from collections import defaultdict
 import numpy as np
 
 from crest_train.datasets.generate import generate_demos
-from crest_train.envs.experts import make_expert
-from crest_train.envs.registry import make_env
 from crest_train.states.candidates import build_candidates, suffix_succeeds
 from crest_train.states.corrective import DemoTrackingExpert, TrackingParams
 from crest_train.states.perturbations.robot_joint import robot_joint
+from crest_train.tasks import make_env, make_expert
 
 METHODS = ("corrective", "scripted", "open_loop")
 BUFFER = 40

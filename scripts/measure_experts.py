@@ -16,9 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crest_train.envs.experts import make_expert
-from crest_train.envs.registry import make_env
-from crest_train.envs.tasks import SUITES
+from crest_train.tasks import SUITES, make_env, make_expert
 
 
 @dataclass(frozen=True)

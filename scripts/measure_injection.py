@@ -88,8 +88,7 @@ def measure_task(
         ValueError: unknown construction or task.
     """
     from crest_train.datasets.generate import generate_demos
-    from crest_train.envs import make_env
-    from crest_train.envs.experts import make_expert
+    from crest_train.tasks import make_env, make_expert
 
     unknown = [c for c in constructions if c not in CONSTRUCTIONS]
     if unknown:

@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crest_train.envs.experts import make_expert
-from crest_train.envs.experts.libero_basket_expert import BASKET_TASKS, goal_objects_held
-from crest_train.envs.registry import make_env
+from crest_train.tasks import make_env, make_expert
+from crest_train.tasks.libero import BASKET_TASKS
+from crest_train.tasks.libero.basket import goal_objects_held
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from crest_train.audit.tables import median_nn_distance
-from crest_train.envs.experts import make_expert
-from crest_train.envs.experts.variation import DemoVariation, default_variation, make_varied_expert
-from crest_train.envs.registry import make_env
-from crest_train.envs.tasks import SUITES
+from crest_train.tasks import SUITES, make_env, make_expert
+from crest_train.tasks.variation import DemoVariation, default_variation, make_varied_expert
 
 PHASES = (0.25, 0.5, 0.75)
 

@@ -6,7 +6,11 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 import crest_train
-from crest_train.config import Config, register_configs, to_config
+from crest_train.algos import ALGOS
+from crest_train.config import Config
+from crest_train.plugins import arm_algos, register_configs, task_names
+from crest_train.plugins import validated as to_config
+from crest_train.policies.build import trainable
 
 CONF = Path(crest_train.__file__).parent / "conf"
 register_configs()
@@ -23,7 +27,7 @@ def _compose(overrides):
 )
 def test_every_config_file_composes(group, name):
     override = f"+experiment={name}" if group == "experiment" else f"{group}={name}"
-    untrainable = group == "policy" and name in ("zero", "expert", "remote", "openvla_oft_remote")
+    untrainable = group == "policy" and not trainable(_compose([override]).policy.type)
     cfg = to_config(_compose([override] + (["stages=0"] if untrainable else [])))
     assert isinstance(cfg, Config)
 
@@ -38,7 +42,7 @@ def test_experiment_presets_differ():
 @pytest.mark.parametrize(
     "override,message",
     [
-        ("algo.name=foo", "unknown algo 'foo'; known: bc, dagger, dart, filtered_bc, residual_rl"),
+        ("algo.name=foo", "unknown algo 'foo'; known: " + ", ".join(ALGOS.known())),
         ("task.name=foo", "unknown task 'foo'; known: .*lift"),
         ("audit.family=foo", "unknown audit.family 'foo'; known: action_noise, .*robot_joint"),
         ("policy.type=foo", "unknown policy 'foo'; known:"),
@@ -56,10 +60,17 @@ def test_experiment_presets_differ():
         ("policy.checkpoint=/nonexistent/%task%", "policy.checkpoint: no checkpoint at"),
         ("algo.expert=oracle", "algo.expert: must be scripted or corrective"),
         ("algo=bc algo.expert=corrective", "algo.expert: bc records fresh demos"),
-        ("arms=[dart,foo]", "unknown arms 'foo'; known: bc, dagger"),
-        ("arms=[dart,dart]", "arms: repeated arm"),
+        ("arms=[{algo:dart},{algo:foo}]", "unknown arms 'foo'; known: bc, dagger"),
+        ("arms=[{algo:dart},{algo:dart}]", "arms: repeated arm"),
+        ("arms=[{algo:dart,resets:nowhere}]", "arms.resets: must be crest or initial_states"),
+        (
+            "arms=[{algo:dart,overrides:{beta:0.5}}]",
+            "arms.dart.overrides: dart has no field 'beta'",
+        ),
+        ("algo=dagger algo.beta=2", "algo.beta: is a probability"),
+        ("algo.name=dagger", "algo.name: 'dagger' is configured by DaggerConfig"),
         ("algo.reset_sigma_dist=gamma", "unknown algo.reset_sigma_dist 'gamma'"),
-        ("algo.curriculum_threshold=2", "algo.curriculum_threshold: must be in"),
+        ("algo=residual_rl algo.curriculum_threshold=2", "algo.curriculum_threshold: must be in"),
         (
             "policy=expert stages=0 audit.executor=process",
             "audit.executor: policy 'expert' reads the envs it acts in",
@@ -72,13 +83,22 @@ def test_bad_values_fail_with_field_name(override, message):
 
 
 def test_arms_resolve_to_algo_configs():
-    from crest_train.config import arm_algos
+    from crest_train.algos.dagger import DaggerConfig
+    from crest_train.algos.residual_rl import ResidualRLConfig
 
-    cfg = to_config(_compose(["arms=[dart,dagger_twin]", "algo.label_budget=77"]))
-    arms = arm_algos(cfg)
-    assert list(arms) == ["dart", "dagger_twin"]
-    assert (arms["dagger_twin"].name, arms["dagger_twin"].resets) == ("dagger", "initial_states")
-    assert arms["dart"].resets == "crest" and arms["dagger_twin"].label_budget == 77
+    arms = (
+        "arms=[{algo:dart},{algo:dagger,resets:initial_states},"
+        "{algo:residual_rl,overrides:{rl_frames:9}}]"
+    )
+    cfg = to_config(_compose([arms, "algo.label_budget=77", "algo.action_noise=0.3"]))
+    algos = arm_algos(cfg)
+    assert list(algos) == ["dart", "dagger_twin", "residual_rl"]
+    twin = algos["dagger_twin"]
+    assert type(twin) is DaggerConfig and (twin.name, twin.resets) == ("dagger", "initial_states")
+    assert algos["dart"].resets == "crest" and twin.label_budget == 77
+    assert algos["dart"].action_noise == 0.3 and twin.beta == 1.0  # shared by name, else default
+    rl = algos["residual_rl"]
+    assert type(rl) is ResidualRLConfig and rl.rl_frames == 9 and rl.label_budget == 77
     twin = to_config(_compose(["algo.resets=initial_states"]))
     assert list(arm_algos(twin)) == ["dart_twin"]
 
@@ -86,13 +106,29 @@ def test_arms_resolve_to_algo_configs():
 def test_compare_interventions_preset():
     cfg = to_config(_compose(["+experiment=compare_interventions"]))
     assert cfg.task.name == "suite_default" and len(cfg.arms) == 9
-    assert {a.removesuffix("_twin") for a in cfg.arms} == {
+    names = [a.name for a in cfg.arms]
+    assert names == [
         "bc",
         "dart",
+        "dart_twin",
         "dagger",
+        "dagger_twin",
         "filtered_bc",
+        "filtered_bc_twin",
         "residual_rl",
-    }
+        "residual_rl_twin",
+    ]
+    algos = arm_algos(cfg)
+    assert algos["residual_rl_twin"].rl_frames == 3000 and algos["bc"].label_budget == 3000
+
+
+def test_a_field_of_another_algo_is_rejected():
+    # algo=dart composes DartConfig, which has no DAgger field: Hydra names the key.
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="Could not override 'algo.beta'"):
+        _compose(["algo.beta=0.5"])
+    assert to_config(_compose(["algo=dagger", "algo.beta=0.5"])).algo.beta == 0.5
 
 
 def test_unknown_key_is_rejected():
@@ -103,8 +139,8 @@ def test_unknown_key_is_rejected():
 
 def test_suite_names_its_tasks():
     cfg = to_config(_compose(["task=suite_default"]))
-    assert cfg.task.tasks == ("lift", "stack", "pick_place_can", "door")
-    assert to_config(_compose(["task=stack"])).task.tasks == ("stack",)
+    assert task_names(cfg) == ("lift", "stack", "pick_place_can", "door")
+    assert task_names(to_config(_compose(["task=stack"]))) == ("stack",)
 
 
 def test_suite_needs_per_task_checkpoints_and_no_single_demo_file(tmp_path):

@@ -2,45 +2,30 @@
 
 Every algo is a :class:`~crest_train.algos.base.Stage`: ``train(ctx) -> StageResult`` turns the
 current policy, the CREST reset source (verified train-split states x perturbed neighbourhoods)
-and an expert into a new policy under a recorded budget.
+and an expert into a new policy under a recorded budget. Each module registers its Stage class
+in :data:`ALGOS` and declares the algorithm's config dataclass (an ``AlgoConfig`` subclass) as
+the class's ``config``; ``ALGOS.make(name, cfg)`` builds one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
 
-_ALGOS: dict[str, Callable] = {}
+from crest_train.registry import Registry
 
-
-def register_algo(name: str):
-    """Class decorator registering a Stage subclass under ``name``."""
-
-    def deco(cls):
-        if name in _ALGOS:
-            raise ValueError(f"algo '{name}' registered twice")
-        cls.name = name
-        _ALGOS[name] = cls
-        return cls
-
-    return deco
+BUILTIN = ("bc", "dagger", "dart", "filtered_bc", "residual_rl")
+"""The modules of ``crest_train.algos`` that register an algo."""
 
 
-def known_algos() -> list[str]:
-    """Sorted registered names."""
-    return sorted(_ALGOS)
+def _load_builtin() -> None:
+    for name in BUILTIN:
+        importlib.import_module(f"crest_train.algos.{name}")
 
 
-def make_algo(name: str, cfg):
-    """Build the registered algo ``name`` with its config; a miss lists the known names."""
-    if name not in _ALGOS:
-        raise ValueError(f"unknown algo '{name}'; known: {', '.join(known_algos())}")
-    return _ALGOS[name](cfg)
+ALGOS: Registry[type] = Registry("algo", loader=_load_builtin)
+"""Algo name -> its Stage class (``cls.config`` is its config dataclass)."""
 
 
-from crest_train.algos import (  # noqa: E402,F401  (registers)
-    bc,
-    dagger,
-    dart,
-    filtered_bc,
-    residual_rl,
-)
+def algo_schemas() -> dict[str, type]:
+    """Algo name -> its config dataclass, for the ConfigStore (``algo/<name>_schema``)."""
+    return {name: cls.config for name, cls in ALGOS.items()}

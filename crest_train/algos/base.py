@@ -107,3 +107,67 @@ class Stage:
         if getattr(self, "last_resets", None) is not None:
             info["resets"] = self.last_resets
         return StageResult(ctx.policy, budget, info, new)
+
+
+def stage_context(
+    run,
+    algo,
+    policy,
+    seed: int,
+    i: int,
+    arm: str,
+    rows_path=None,
+    parent: str = "0_base",
+    progress: bool = True,
+) -> StageContext:
+    """What round ``i`` of ``arm`` may use on one task of a run.
+
+    Args:
+        run: the task's part of the run (``task``, ``dir``, ``make_env``, ``resets``: the
+            verified train states, ``train_demos``; a ``crest_train.taskrun.TaskRun``).
+        algo: the arm's algo config (``resets`` and ``expert`` pick the registries' entries).
+        policy: the policy the round starts from.
+        seed: the run's seed (the round's root seed is ``seed + 1000 * i``).
+        i: the round (1 = the first stage after the base policy).
+        arm: the arm's name (its earlier rounds' data are ``<j>_<arm>.data.npz``).
+        rows_path: the run's rows, read for ``algo.fragility_weighted`` (parent's audit).
+        parent: the stage whose audit gives the fragility weights.
+        progress: show progress bars.
+    """
+    from crest_train.datasets.generate import bc_arrays
+    from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
+    from crest_train.states.labellers import LABELLERS
+    from crest_train.states.verified import RESET_STATES
+
+    ctx = StageContext(
+        policy=policy,
+        resets=RESET_STATES.get(algo.resets)(run.resets, run.train_demos),
+        make_env=run.make_env,
+        expert=LABELLERS.get(algo.expert)(run.task, run.train_demos),
+        demo_data=bc_arrays(run.train_demos, (STATE_KEY, ENV_STATE_KEY)),
+        seed=seed + 1000 * i,
+        progress=progress,
+        round=i,
+        previous=previous_data(run.dir / "checkpoints", i, arm),
+    )
+    if algo.fragility_weighted:
+        ctx.fragility = task_fragility(rows_path, run.task, parent)
+    return ctx
+
+
+def previous_data(ckpt_dir, i: int, arm: str) -> dict | None:
+    """The data collected by rounds 1..i-1 of ``arm`` (``<i>_<arm>.data.npz``), or None."""
+    from crest_train.datasets.generate import concat_bc
+
+    files = [ckpt_dir / f"{j}_{arm}.data.npz" for j in range(1, i)]
+    parts = [dict(np.load(f)) for f in files if f.exists()]
+    return concat_bc(*parts) if parts else None
+
+
+def task_fragility(rows_path, task: str, parent: str) -> dict[str, float]:
+    """``task/phase`` -> failure rate at sigma > 0 in ``parent``'s audit of ``task``."""
+    from crest_train.audit.rows import read_rows
+    from crest_train.states.reset_source import fragility_from_rows
+
+    rows = [r for r in read_rows(rows_path) if r.get("task", task) == task]
+    return fragility_from_rows(rows, parent)

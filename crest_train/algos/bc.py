@@ -8,23 +8,44 @@ intervention's gain is just more data?
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from tqdm.auto import tqdm
 
-from crest_train.algos import register_algo
+from crest_train.algos import ALGOS
 from crest_train.algos.base import Stage, StageContext
+from crest_train.config import AlgoConfig, check
 
 BC_SEED_OFFSET = 200_000
 """Demo seeds of the bc arm start here (the run's demos use 0.., official starts 100000..)."""
 
 
-@register_algo("bc")
+@dataclass
+class BCConfig(AlgoConfig):
+    """The bc control arm's fields (the shared ones; it needs the scripted expert)."""
+
+    name: str = "bc"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check(
+            self.expert == "scripted",
+            "algo.expert",
+            "bc records fresh demos from new starts: it needs the scripted expert",
+        )
+
+
+@ALGOS.register("bc")
 class BC(Stage):
     """The bc control arm.
 
     Collects clean expert demos from ``reset(seed)`` until ``label_budget`` labels (or
     ``n_episodes`` episodes when the budget is 0).
     """
+
+    name = "bc"
+    config = BCConfig
 
     def collect(self, ctx: StageContext) -> tuple[dict[str, np.ndarray], dict]:
         """Clean expert episodes from fresh seeded starts, cut at the label budget."""

@@ -8,10 +8,13 @@ the run, and the policy is retrained (fine-tuned) on the aggregate, then audited
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from crest_train.algos import register_algo
+from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
+from crest_train.config import AlgoConfig, check
 
 
 def beta_schedule(beta: float, decay: float):
@@ -19,9 +22,32 @@ def beta_schedule(beta: float, decay: float):
     return lambda i: float(beta * decay ** (i - 1))
 
 
-@register_algo("dagger")
+@dataclass
+class DaggerConfig(AlgoConfig):
+    """DAgger's fields: the shared ones plus the expert-mixing schedule."""
+
+    name: str = "dagger"
+    beta: float = 1.0
+    """Probability that the expert's action is executed in round 1."""
+    beta_decay: float = 0.5
+    """beta of round i is ``beta * beta_decay ** (i - 1)``."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check(0 <= self.beta <= 1, "algo.beta", f"is a probability, got {self.beta}")
+        check(
+            0 <= self.beta_decay <= 1,
+            "algo.beta_decay",
+            f"must be in [0, 1], got {self.beta_decay}",
+        )
+
+
+@ALGOS.register("dagger")
 class DAgger(ResetStage):
     """DAgger stage. cfg fields as DART's plus ``beta`` and ``beta_decay``."""
+
+    name = "dagger"
+    config = DaggerConfig
 
     aggregate_rounds = True
 

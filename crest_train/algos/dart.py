@@ -8,13 +8,29 @@ is fine-tuned.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from crest_train.algos import register_algo
+from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
+from crest_train.config import AlgoConfig, non_negative
 
 
-@register_algo("dart")
+@dataclass
+class DartConfig(AlgoConfig):
+    """DART's fields: the shared ones plus the injected action noise."""
+
+    name: str = "dart"
+    action_noise: float = 0.1
+    """Std of the Gaussian noise on the executed arm action dims (action units, in [-1, 1])."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        non_negative(self, "action_noise")
+
+
+@ALGOS.register("dart")
 class DART(ResetStage):
     """DART stage.
 
@@ -22,6 +38,9 @@ class DART(ResetStage):
     episode; unit of the family), ``action_noise`` (std on arm action dims, action units),
     ``buffer_steps``, ``finetune_steps``, ``batch_size``, ``lr``, ``label_budget``.
     """
+
+    name = "dart"
+    config = DartConfig
 
     def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
         """The expert's clean label; executed with N(0, action_noise^2) on the arm dims."""

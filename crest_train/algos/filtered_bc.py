@@ -8,15 +8,34 @@ expert is queried, so it works for any LeRobot policy and any demo file.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from crest_train.algos import register_algo
+from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
+from crest_train.config import AlgoConfig, non_negative
 
 
-@register_algo("filtered_bc")
+@dataclass
+class FilteredBCConfig(AlgoConfig):
+    """Filtered BC's fields: the shared ones plus the exploration noise."""
+
+    name: str = "filtered_bc"
+    action_noise: float = 0.1
+    """Std of the exploration noise on the policy's executed arm action dims (action units)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        non_negative(self, "action_noise")
+
+
+@ALGOS.register("filtered_bc")
 class FilteredBC(ResetStage):
     """Filtered-BC stage. cfg fields as DART's (``action_noise`` explores around the policy)."""
+
+    name = "filtered_bc"
+    config = FilteredBCConfig
 
     expert_labels = False
 

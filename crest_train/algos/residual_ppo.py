@@ -33,7 +33,7 @@ from crest_train.policies.residual import (
     concat_obs,
     mlp_trunk,
 )
-from crest_train.states.perturbations import make_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
 from crest_train.states.seeds import stable_seed
 
 GAMMA = 0.99
@@ -106,7 +106,7 @@ class ResidualEnv(EnvBase):
         super().__init__(device="cpu", batch_size=())
         self.sim, self.base, self.resets, self.cfg = sim, base, list(resets), cfg
         self.curriculum, self.seed, self.scale = curriculum, seed, float(scale)
-        self.perturb = make_perturbation(cfg.reset_family)
+        self.perturb = PERTURBATIONS.get(cfg.reset_family)
         self.obs_keys, self.outcomes, self.episodes = OBS_KEYS, [], 0
         self._obs = sim.observation()
         self._make_specs(concat_obs(self._obs).shape[-1], sim.action_dim)

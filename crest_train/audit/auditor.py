@@ -134,6 +134,43 @@ def full_horizon_jobs(plan: AuditPlan, stage: str, policy_id: str, upper: float)
     return jobs
 
 
+def stage_jobs(
+    a,
+    plan: AuditPlan,
+    starts: Sequence[tuple[int, SimState]],
+    stage: str,
+    policy_id: str,
+    task: str,
+    horizon: int,
+    base: bool = False,
+    reached: AuditPlan | None = None,
+) -> list[Job]:
+    """Every rollout of one stage's audit of one task, in this order.
+
+    Official starts (``a.start_sigmas``), the CREST grid of ``plan``, the grid of the policy's
+    own ``reached`` states (if any) and, for the ``base`` stage with ``a.full_horizon``, the
+    full-horizon control.
+
+    Args:
+        a: the audit config (``AuditConfig``).
+        plan: the matched audit plan of the task's verified states.
+        starts: the task's official starts, ``[(seed, snapshot)]``.
+        stage: the stage name the rows carry (``0_base``, ``1_dart``).
+        policy_id: the policy's id the rows carry.
+        task: the task name.
+        horizon: the task's horizon (control steps) for the official starts.
+        base: whether this is the base stage (adds the full-horizon control).
+        reached: the plan of the policy's own verified states (``audit.policy_reached``).
+    """
+    jobs = official_start_jobs(starts, task, horizon, stage, policy_id, a.start_sigmas, a.seed)
+    jobs += audit_jobs(plan, stage, policy_id)
+    if reached is not None:
+        jobs += audit_jobs(reached, stage, policy_id)
+    if base and a.full_horizon:
+        jobs += full_horizon_jobs(plan, stage, policy_id, a.auc_upper)
+    return jobs
+
+
 def run_and_record(
     envs,
     policy: Policy,
@@ -185,11 +222,6 @@ def oracle_jobs(plan: AuditPlan, kind: str = "oracle_suffix") -> list[Job]:
         key = {**j.key, "kind": kind}
         jobs.append(Job(key, j.start, j.family, j.sigma, j.noise_seed, j.horizon, j.meta))
     return jobs
-
-
-def oracle_suffix_jobs(plan: AuditPlan) -> list[Job]:
-    """The perturbed expert-suffix oracle's jobs (:func:`oracle_jobs` of ``oracle_suffix``)."""
-    return oracle_jobs(plan, "oracle_suffix")
 
 
 class _ClosedLoop:
@@ -255,15 +287,3 @@ def run_oracle(
             actions = _ClosedLoop(env, trackers[name].action, j.horizon)
         rows.append({**run_open_loop(env, j, actions), **common})
     return writer.append(rows)
-
-
-def run_oracle_suffix(
-    env: SimEnv,
-    plan: AuditPlan,
-    demos: dict,
-    writer: RowWriter,
-    common: dict,
-    progress: bool = True,
-) -> int:
-    """The perturbed expert-suffix oracle (:func:`run_oracle` with ``oracle_suffix``)."""
-    return run_oracle(env, plan, demos, writer, common, "oracle_suffix", progress)

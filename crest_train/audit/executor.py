@@ -1,7 +1,7 @@
 """Where the rollout envs live: this process, worker processes, or Ray actors.
 
 Every pool holds ``n_envs`` envs of one task, built by a picklable ``make_env`` (e.g.
-``functools.partial(crest_train.app.make_task_env, task, horizon)``), and offers what
+``functools.partial(crest_train.taskrun.make_task_env, task, horizon)``), and offers what
 ``crest_train.audit.rollout.run_batch`` needs (``EnvBackend``): start jobs on envs 0..B-1 and
 step a subset of envs with given actions. The policy stays in the calling process and sees one
 (B, D) batch per control step whatever the pool, so the batches, and therefore the rows, are

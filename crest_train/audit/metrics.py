@@ -25,6 +25,7 @@ from crest_train.audit.tables import (
     recovery_given_oracle,
     scale_audit,
 )
+from crest_train.config import AuditConfig
 from crest_train.states.ids import row_task, state_task
 
 
@@ -92,7 +93,7 @@ def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
 
 def stage_metrics(
     rows: Sequence[dict],
-    auc_upper: float = 0.03,
+    auc_upper: float = AuditConfig.auc_upper,
     n_candidates: int | None = None,
     n_boot: int = 10_000,
     seed: int = 0,
@@ -312,8 +313,8 @@ TWIN = "_twin"
 def run_metrics(
     rows: Sequence[dict],
     stages: Sequence[str],
-    auc_upper: float = 0.03,
-    clean_tol: float = 0.02,
+    auc_upper: float = AuditConfig.auc_upper,
+    clean_tol: float = AuditConfig.clean_tol,
     n_candidates: int | None = None,
     n_boot: int = 10_000,
     expert_states: dict | None = None,

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from crest_train.audit.rollout import Job, run_jobs, stack_obs
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.policies.base import Policy
-from crest_train.states.candidates import Candidate
+from crest_train.states.candidates import Candidate, Verdict
 
 
 def rollout_snapshots(
@@ -82,28 +82,22 @@ def verify_reached(
     cands: Sequence[Candidate],
     buffer_steps: int,
     zero_steps: int = 10,
-) -> list[dict]:
+) -> list[Verdict]:
     """Verifier success (within remaining + buffer steps) and zero-action sanity per candidate.
 
     Returns:
-        One dict per candidate: ``state_id``, ``valid``, ``zero_terminal``, ``verifier``
-        (its policy id), ``verified``.
+        One :class:`~crest_train.states.candidates.Verdict` per candidate (the same verdict
+        type as the demo states'): ``valid`` is the verifier's success.
     """
     from crest_train.policies.zero import ZeroPolicy
 
     valid = run_jobs(envs, verifier, _jobs(cands, lambda c: c.remaining + buffer_steps), "", False)
     zero = run_jobs(envs, ZeroPolicy(), _jobs(cands, lambda c: zero_steps), "", False)
-    out = []
-    for c, v, z in zip(cands, valid, zero, strict=True):
-        ok = v["status"] == "ok" and v["success"]
-        trivial = z["status"] == "ok" and z["success"]
-        out.append(
-            {
-                "state_id": c.state_id,
-                "valid": bool(ok),
-                "zero_terminal": bool(trivial),
-                "verifier": verifier.policy_id,
-                "verified": bool(ok and not trivial),
-            }
+    return [
+        Verdict(
+            c.state_id,
+            bool(v["status"] == "ok" and v["success"]),
+            bool(z["status"] == "ok" and z["success"]),
         )
-    return out
+        for c, v, z in zip(cands, valid, zero, strict=True)
+    ]

@@ -1,8 +1,8 @@
 """The report: ``report.md``, ``metrics.json`` and ``r_sigma.png`` rebuilt from a run directory.
 
-Usage: ``python -m crest_train.audit.report <run dir>``. Reads ``rows.jsonl`` (every number) and
-``run_info.json`` (stage order, wall times, the command); the run itself writes its report
-through this same code.
+Usage: ``python -m crest_train.audit.report <run dir>``. Reads ``rows.jsonl`` (every number),
+``run_info.json`` (stage order, wall times, the command) and the audit bounds (:func:`audit_bounds`:
+``config.json``, else ``run_info.json``); the run itself writes its report through this same code.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from pathlib import Path
 
 from crest_train.audit.metrics import run_metrics
 from crest_train.audit.rows import read_rows
+from crest_train.config import AuditConfig
 
 
 def _pct(d: dict | None) -> str:
@@ -529,6 +530,20 @@ def scale_table(metrics: dict, stage: str) -> list[str]:
     return lines
 
 
+def audit_bounds(run_dir: Path, info: dict) -> tuple[float, float]:
+    """The run's ``(auc_upper, clean_tol)``: AUC range upper end (family unit, rad) and clean tol.
+
+    Each is read from ``run_dir/config.json``'s ``audit`` (the resolved config a run saves),
+    else from ``info["audit"]`` (``run_info.json``: older records, and a comparison's
+    ``--clean-tol``), else the :class:`~crest_train.config.AuditConfig` default.
+    """
+    path = run_dir / "config.json"
+    saved = json.loads(path.read_text()).get("audit", {}) if path.exists() else {}
+    bounds = {"auc_upper": AuditConfig.auc_upper, "clean_tol": AuditConfig.clean_tol}
+    bounds |= {k: v for k, v in {**info.get("audit", {}), **saved}.items() if k in bounds}
+    return bounds["auc_upper"], bounds["clean_tol"]
+
+
 def build_report(run_dir: str | Path) -> dict:
     """Rebuild report.md, metrics.json and the plots of a run from its rows; returns metrics."""
     run_dir = Path(run_dir)
@@ -541,12 +556,12 @@ def build_report(run_dir: str | Path) -> dict:
     stages = info.get("stages") or sorted(
         {r["stage"] for r in rows if r["kind"] != "oracle_suffix"}
     )
-    cfg = info.get("audit", {})
+    auc_upper, clean_tol = audit_bounds(run_dir, info)
     metrics = run_metrics(
         rows,
         stages,
-        cfg.get("auc_upper", 0.03),
-        cfg.get("clean_tol", 0.02),
+        auc_upper,
+        clean_tol,
         n_candidates=info.get("candidates"),
         expert_states=expert_states(run_dir / "verified.json"),
         parents=info.get("parents"),

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from crest_train.envs.base import Observation, SimEnv, SimState
 from crest_train.policies.base import Policy
-from crest_train.states.perturbations import make_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
 
 INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
 """MuJoCo warnings that mean the simulation went unstable (``mj_step`` resets the data after
@@ -94,7 +94,7 @@ def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
         from crest_train.states.fidelity import no_change
 
         return env.observation(), no_change(env)
-    measures = make_perturbation(job.family)(env, job.sigma, np.random.default_rng(job.noise_seed))
+    measures = PERTURBATIONS.get(job.family)(env, job.sigma, np.random.default_rng(job.noise_seed))
     return env.observation(), measures
 
 

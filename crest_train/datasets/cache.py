@@ -44,26 +44,29 @@ def default_cache_dir() -> Path:
 def code_hash(task: str) -> str:
     """12 hex digits of SHA-256 over every source a demo depends on, and the sim versions.
 
-    The expert module, the shared expert helpers, the generator, the robosuite env wrapper and
-    the task specs, plus the robosuite and MuJoCo versions; for a LIBERO task also the LIBERO
-    backend (``libero_env``, ``libero_eval``) and the LIBERO distribution's version.
+    The task's expert module (a built-in task's module holds its spec too), the shared expert
+    code (``tasks.control``, ``tasks.grasping``), the plugin base, the generator, the robosuite
+    backend and ``TaskSpec``, plus the robosuite and MuJoCo versions; for a LIBERO task also
+    the LIBERO family (``tasks.libero``), backend (``libero_env``, ``libero_eval``) and the
+    LIBERO distribution's version.
 
     Args:
         task: registered expert task name.
     """
     from importlib.metadata import version
 
+    from crest_train import tasks
     from crest_train.datasets import generate
-    from crest_train.envs import fast_step, robosuite_env, tasks
-    from crest_train.envs.experts import common, make_expert
+    from crest_train.envs import fast_step, robosuite_env, spec
+    from crest_train.tasks import base, control, grasping
 
-    expert_module = sys.modules[type(make_expert(task)).__module__]
-    modules = [expert_module, common, generate, robosuite_env, fast_step, tasks]
+    expert_module = sys.modules[type(tasks.make_expert(task)).__module__]
+    modules = [expert_module, control, grasping, base, generate, robosuite_env, fast_step, spec]
     versions = f"robosuite=={version('robosuite')} mujoco=={version('mujoco')}"
     if is_libero(task):
         from crest_train.envs import libero_env, libero_eval
 
-        modules += [libero_env, libero_eval]
+        modules += [tasks.libero, libero_env, libero_eval]
         versions += f" {libero_version()}"
     h = hashlib.sha256()
     for module in modules:
@@ -74,7 +77,7 @@ def code_hash(task: str) -> str:
 
 def is_libero(task: str) -> bool:
     """Whether ``task`` is a LIBERO task name (``libero_<suite>/<i>``; imports no LIBERO)."""
-    from crest_train.envs.libero_env import is_libero_task
+    from crest_train.envs.libero_eval import is_libero_task
 
     return is_libero_task(task)
 
@@ -154,8 +157,7 @@ def cached_demos(
 def _generate(task: str, n: int, seed: int, path: Path, progress: bool) -> None:
     from crest_train.datasets.generate import generate_demos
     from crest_train.datasets.robomimic_hdf5 import write_demos
-    from crest_train.envs.experts import make_expert
-    from crest_train.envs.registry import make_env
+    from crest_train.tasks import make_env, make_expert
 
     demos = generate_demos(lambda: make_env(task), make_expert(task), n, seed, progress=progress)
     env = make_env(task)
@@ -179,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from tqdm.auto import tqdm
 
-    from crest_train.envs.tasks import SUITES
+    from crest_train.tasks import SUITES
 
     p = argparse.ArgumentParser(prog="python -m crest_train.datasets.cache", description=__doc__)
     p.add_argument("--tasks", nargs="+", default=list(SUITES["suite_default"]))

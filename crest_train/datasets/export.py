@@ -14,7 +14,7 @@ SOURCE is one of
 * a stage's collected data (``checkpoints/<stage>.data.npz``, BC format: DART / DAgger rounds),
   ``lerobot`` only (it holds no simulator states, which LIBERO files need).
 
-The language instruction defaults to the task's (``export_lerobot.INSTRUCTIONS``); for an
+The language instruction defaults to the task's (its plugin's ``Task.instruction``); for an
 ``.npz`` it is read from the run's ``demos.hdf5`` next to ``checkpoints/`` when there is one.
 Nothing is ever overwritten. LeRobot runs offline (``HF_HUB_OFFLINE=1`` unless set).
 """

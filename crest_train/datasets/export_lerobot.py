@@ -52,21 +52,22 @@ STATE_NAMES = [
 ]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
-INSTRUCTIONS: dict[str, str] = {
-    "lift": "lift the cube",
-    "stack": "stack the red cube on the green cube",
-    "pick_place_can": "pick up the can and place it in its bin",
-    "door": "open the door",
-}
-"""Default language instruction per task (robosuite tasks carry none)."""
-
-_ENV_TASKS = {"Lift": "lift", "Stack": "stack", "PickPlaceCan": "pick_place_can", "Door": "door"}
-
 
 def default_instruction(task: str) -> str:
-    """The default instruction of a task name (``lift``) or robosuite env name (``Lift``)."""
-    task = _ENV_TASKS.get(task, task)
-    return INSTRUCTIONS.get(task, task.replace("_", " "))
+    """The default instruction of a task name (``lift``) or robosuite env name (``Lift``).
+
+    The task plugin's ``Task.instruction`` (robosuite tasks carry none); else the name with
+    spaces for underscores.
+    """
+    from crest_train.tasks import TASKS, task_for_env_name
+
+    try:
+        plugin = task_for_env_name(task)
+    except ValueError:
+        plugin = TASKS.find(task)
+    if plugin is not None and plugin.instruction:
+        return plugin.instruction
+    return task.replace("_", " ")
 
 
 def episodes_of(data_or_demos: Sequence[Demo] | dict[str, np.ndarray]) -> list[dict]:

@@ -84,7 +84,7 @@ def default_problem_info(env_args: dict, language_instruction: str | None = None
 
 def arm_qpos_indices_for(env_args: dict) -> np.ndarray:
     """Indices into ``qpos`` of the 7 arm joints, read from an env built from ``env_args``."""
-    from crest_train.envs.registry import env_from_env_args
+    from crest_train.tasks import env_from_env_args
 
     env = env_from_env_args(env_args)
     try:

@@ -11,7 +11,7 @@ def main(argv: list[str] | None = None) -> int:
     import sys
 
     from crest_train.datasets.robomimic_hdf5 import demo_names, read_demo, read_env_args
-    from crest_train.envs.registry import env_from_env_args
+    from crest_train.tasks import env_from_env_args
 
     p = argparse.ArgumentParser(
         prog="python -m crest_train.datasets.replay",

@@ -1,10 +1,9 @@
-"""Simulator backends behind the ``SimEnv`` protocol, a task registry and gymnasium ids.
+"""Simulator backends behind the ``SimEnv`` protocol: robosuite, LIBERO, fast stepping, cameras.
 
-Importing this package registers the gymnasium ids (``crest_train/Lift-v0``) but does not
-import robosuite; that happens when an env is built.
+Importing this package imports no simulator; a backend imports robosuite when an env is built.
+Tasks (which spec, expert, instruction) are plugins in ``crest_train.tasks``.
 """
 
-from crest_train.envs import gym_env  # noqa: F401  (registers gymnasium ids)
 from crest_train.envs.base import (
     ACTION_KEY,
     ENV_STATE_KEY,
@@ -13,22 +12,15 @@ from crest_train.envs.base import (
     SimEnv,
     SimState,
 )
-from crest_train.envs.registry import TASKS, known_tasks, make_env, register_task
-from crest_train.envs.tasks import SUITES, TASK_SPECS, TaskSpec, known_suites
+from crest_train.envs.spec import ROBOT_STATE_KEYS, TaskSpec
 
 __all__ = [
     "ACTION_KEY",
     "ENV_STATE_KEY",
+    "ROBOT_STATE_KEYS",
     "STATE_KEY",
-    "TASKS",
-    "SUITES",
-    "TASK_SPECS",
     "Observation",
     "SimEnv",
     "SimState",
     "TaskSpec",
-    "known_suites",
-    "known_tasks",
-    "make_env",
-    "register_task",
 ]

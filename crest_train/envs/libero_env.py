@@ -50,7 +50,6 @@ from __future__ import annotations
 import contextlib
 import io
 import os
-import re
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
@@ -60,13 +59,15 @@ import numpy as np
 from crest_train.envs import cameras as _cameras
 from crest_train.envs.base import ENV_STATE_KEY, Observation, SimState
 from crest_train.envs.fast_step import FastStepper, register_passthrough_pre_action
-from crest_train.envs.libero_eval import NUM_SETTLE_STEPS, SETTLE_ACTION, max_steps_for
+from crest_train.envs.libero_eval import (
+    NUM_SETTLE_STEPS,
+    SETTLE_ACTION,
+    max_steps_for,
+    parse_task,
+)
 from crest_train.envs.robosuite_env import ROBOSUITE_ENV_TYPE, RobosuiteEnv, _numpy_seed
-from crest_train.envs.tasks import ROBOT_STATE_KEYS, TaskSpec
+from crest_train.envs.spec import ROBOT_STATE_KEYS, TaskSpec
 from crest_train.envs.threads import limit_blas_threads
-
-LIBERO_TASK_RE = re.compile(r"^(libero_[A-Za-z0-9_.]+)/(\d+)$")
-"""``libero_<suite>/<task index>``, e.g. ``libero_object/0``, ``libero_10/9``."""
 
 DEFAULT_HORIZON = 520
 """Policy steps for suites without an OFT limit (``libero_100``, ...): libero_10's."""
@@ -92,23 +93,6 @@ _FORCED_KWARGS = {
     "use_camera_obs": False,
     "ignore_done": True,  # horizons are managed by callers
 }
-
-
-def parse_task(task: str) -> tuple[str, int]:
-    """``libero_object/3`` -> ``("libero_object", 3)``.
-
-    Raises:
-        ValueError: not of the form ``libero_<suite>/<index>``.
-    """
-    match = LIBERO_TASK_RE.match(task)
-    if match is None:
-        raise ValueError(f"not a LIBERO task name (libero_<suite>/<index>): {task!r}")
-    return match.group(1), int(match.group(2))
-
-
-def is_libero_task(task: str) -> bool:
-    """Whether ``task`` names a LIBERO task (``libero_<suite>/<index>``); imports nothing."""
-    return LIBERO_TASK_RE.match(task) is not None
 
 
 # ---------------------------------------------------------------------------- LIBERO import

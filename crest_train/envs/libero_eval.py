@@ -1,6 +1,8 @@
-"""Official-start evaluation on LIBERO, as OpenVLA-OFT's ``run_libero_eval.py`` runs it.
+"""LIBERO's task names and OpenVLA-OFT's official-start conventions (no LIBERO import).
 
-One trial of task ``libero_<suite>/<i>`` from official initial state ``k``:
+Task names are ``libero_<suite>/<i>`` (``parse_task``, ``is_libero_task``). One official-start
+trial of task ``libero_<suite>/<i>`` from official initial state ``k``, as OpenVLA-OFT's
+``run_libero_eval.py`` runs it (``run_trial``):
 
 1. ``env.reset()`` then ``env.set_init_state(get_task_init_states(i)[k])``
    (``LiberoEnv.reset_to_init_state(k)``);
@@ -22,13 +24,16 @@ audit rollout from ``reset(official_seed(k))`` for ``horizon`` steps is trial ``
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from crest_train.envs.base import Observation
+
+LIBERO_TASK_RE = re.compile(r"^(libero_[A-Za-z0-9_.]+)/(\d+)$")
+"""``libero_<suite>/<task index>``, e.g. ``libero_object/0``, ``libero_10/9``."""
 
 SETTLE_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 """OFT's ``get_libero_dummy_action``: no arm motion, gripper open."""
@@ -51,6 +56,23 @@ TASK_MAX_STEPS: dict[str, int] = {
 _SUITE_PREFIX = re.compile(
     r"^(libero_spatial|libero_object|libero_goal|libero_10|libero_90)(?:_|$)"
 )
+
+
+def parse_task(task: str) -> tuple[str, int]:
+    """``libero_object/3`` -> ``("libero_object", 3)``.
+
+    Raises:
+        ValueError: not of the form ``libero_<suite>/<index>``.
+    """
+    match = LIBERO_TASK_RE.match(task)
+    if match is None:
+        raise ValueError(f"not a LIBERO task name (libero_<suite>/<index>): {task!r}")
+    return match.group(1), int(match.group(2))
+
+
+def is_libero_task(task: str) -> bool:
+    """Whether ``task`` names a LIBERO task (``libero_<suite>/<index>``); imports nothing."""
+    return LIBERO_TASK_RE.match(task) is not None
 
 
 def suite_of(task: str) -> str:
@@ -88,31 +110,6 @@ class Trial:
     init_state: int
     success: bool
     steps: int
-
-
-@dataclass(frozen=True)
-class EvalResult:
-    """Trials of one task.
-
-    Attributes:
-        task: ``libero_<suite>/<i>``.
-        max_steps: policy-step limit of every trial.
-        trials: in the order run.
-    """
-
-    task: str
-    max_steps: int
-    trials: tuple[Trial, ...]
-
-    @property
-    def n_success(self) -> int:
-        """Number of successful trials."""
-        return sum(t.success for t in self.trials)
-
-    @property
-    def success_rate(self) -> float:
-        """Fraction of successful trials (nan with no trial)."""
-        return self.n_success / len(self.trials) if self.trials else float("nan")
 
 
 def as_step_fn(policy: Any) -> tuple[Callable[[Observation], np.ndarray], Callable[[], None]]:
@@ -163,40 +160,3 @@ def run_trial(
         if env.success():
             return Trial(int(init_state), True, t + 1)
     return Trial(int(init_state), False, limit)
-
-
-def evaluate(
-    task_or_env,
-    policy: Any,
-    init_states: Sequence[int] | None = None,
-    max_steps: int | None = None,
-    num_settle_steps: int = NUM_SETTLE_STEPS,
-    **env_kwargs,
-) -> EvalResult:
-    """OFT's per-task evaluation loop: trial ``k`` from official initial state ``k``.
-
-    Args:
-        task_or_env: ``libero_<suite>/<i>`` (an env is built and closed here) or a ``LiberoEnv``.
-        policy: see ``as_step_fn``.
-        init_states: initial-state indices to run; default all (OFT: ``range(50)``).
-        max_steps: policy-step limit; default OFT's for the suite (``TASK_MAX_STEPS``).
-        num_settle_steps: settle steps before each trial's first policy step.
-        **env_kwargs: ``LiberoEnv`` arguments when a task name is given.
-    """
-    owned = isinstance(task_or_env, str)
-    if owned:
-        from crest_train.envs.libero_env import LiberoEnv
-
-        env = LiberoEnv(task_or_env, **env_kwargs)
-    else:
-        if env_kwargs:
-            raise TypeError("env_kwargs apply only when a task name is given")
-        env = task_or_env
-    try:
-        limit = max_steps_for(env.suite) if max_steps is None else int(max_steps)
-        ks = range(env.n_init_states) if init_states is None else init_states
-        trials = tuple(run_trial(env, policy, int(k), limit, num_settle_steps) for k in ks)
-        return EvalResult(task=env.task, max_steps=limit, trials=trials)
-    finally:
-        if owned:
-            env.close()

@@ -41,7 +41,7 @@ import numpy as np
 from crest_train.envs import cameras as _cameras
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation, SimState
 from crest_train.envs.fast_step import FastStepper
-from crest_train.envs.tasks import TASK_SPECS, TaskSpec, spec_for_env_name
+from crest_train.envs.spec import TaskSpec
 from crest_train.envs.threads import limit_blas_threads
 
 ROBOSUITE_ENV_TYPE = 1
@@ -131,8 +131,9 @@ class RobosuiteEnv:
     """One robosuite task behind the SimEnv protocol.
 
     Args:
-        task: registered task name (``lift``).
-        horizon: episode length in control steps; defaults to the task's.
+        spec: the task's spec (a task plugin's ``Task.spec``; build by name with
+            ``crest_train.tasks.make_env``).
+        horizon: episode length in control steps; defaults to the spec's.
         cameras: cameras rendered into every observation as ``observation.images.<camera>``
             (``agentview``, ``wrist`` = ``robot0_eye_in_hand``, or any robosuite camera name);
             empty (the default): state only, no GL needed.
@@ -147,7 +148,8 @@ class RobosuiteEnv:
     Raises:
         RuntimeError: cameras were asked for and no offscreen GL context can be made (the
             message names ``MUJOCO_GL``).
-        ValueError: unknown task or camera, or a bad ``camera_size``.
+        TypeError: ``spec`` is not a ``TaskSpec`` (a task name: use ``tasks.make_env``).
+        ValueError: unknown camera, or a bad ``camera_size``.
     """
 
     reset_cache_size = _RESET_CACHE_SIZE
@@ -157,18 +159,21 @@ class RobosuiteEnv:
 
     def __init__(
         self,
-        task: str = "lift",
+        spec: TaskSpec,
         horizon: int | None = None,
         cameras: Sequence[str] = (),
         camera_size: int | tuple[int, int] = (128, 128),
         fast_step: bool = True,
         **env_kwargs,
     ):
-        if task not in TASK_SPECS:
-            raise ValueError(f"unknown task {task!r}; known: {', '.join(sorted(TASK_SPECS))}")
+        if not isinstance(spec, TaskSpec):
+            raise TypeError(
+                f"RobosuiteEnv takes a TaskSpec, got {spec!r}; build a task by name with "
+                "crest_train.tasks.make_env"
+            )
         limit_blas_threads(1)
-        self.spec: TaskSpec = TASK_SPECS[task]
-        self.task = task
+        self.spec: TaskSpec = spec
+        self.task = spec.name
         self.horizon = int(horizon if horizon is not None else self.spec.horizon)
         self.object_joints = self.spec.object_joints
         self.cameras: tuple[str, ...] = self._check_cameras(cameras)
@@ -245,23 +250,23 @@ class RobosuiteEnv:
                 self.env.modify_observable(name, "enabled", False)
 
     @classmethod
-    def from_env_args(cls, env_args: dict, **overrides) -> RobosuiteEnv:
+    def from_env_args(cls, env_args: dict, spec: TaskSpec, **overrides) -> RobosuiteEnv:
         """Rebuild an env from robomimic ``env_args`` (``env_name``, ``type``, ``env_kwargs``).
 
         Args:
             env_args: robomimic env metadata, e.g. from a dataset's ``data.attrs["env_args"]``.
+            spec: the spec of the task ``env_args`` records (``tasks.env_from_env_args`` finds it).
             **overrides: keyword arguments that replace recorded ``env_kwargs`` entries.
 
         Raises:
-            ValueError: not a robosuite env, or a robosuite env with no registered task.
+            ValueError: not a robosuite env.
         """
         env_type = env_args.get("type", ROBOSUITE_ENV_TYPE)
         if env_type != ROBOSUITE_ENV_TYPE:
             raise ValueError(f"env_args type {env_type!r} is not robosuite ({ROBOSUITE_ENV_TYPE})")
-        spec = spec_for_env_name(env_args["env_name"])
         kwargs = {**dict(env_args.get("env_kwargs", {})), **overrides}
         kwargs.pop("env_name", None)
-        return cls(spec.name, **kwargs)
+        return cls(spec, **kwargs)
 
     # ------------------------------------------------------------------ handles
     @property

@@ -1,4 +1,4 @@
-"""Policies behind one protocol (``base.Policy``) and a ``make_policy`` registry.
+"""Policies behind one protocol (``base.Policy``) and one registry (:data:`POLICIES`).
 
 LeRobot is imported lazily (it takes ~20 s): nothing here imports it until a LeRobot-backed
 policy is built.
@@ -11,6 +11,7 @@ from typing import Any
 
 from crest_train.policies.base import ObservationBatch, Policy
 from crest_train.policies.zero import ZeroPolicy
+from crest_train.registry import Registry
 
 SMALL_ACT: dict[str, Any] = {
     "dim_model": 128,
@@ -39,6 +40,21 @@ LEROBOT_PRESETS: dict[str, dict[str, Any]] = {
     "act": SMALL_ACT,
     "diffusion": SMALL_DIFFUSION,
 }
+"""LeRobot policy type -> the config overrides a fresh policy of that type starts from."""
+
+TRAINABLE = frozenset(LEROBOT_PRESETS)
+"""The policy names BC and the stages can train (the LeRobot types)."""
+
+POLICIES: Registry[Callable[..., Policy]] = Registry("policy")
+"""Policy name -> factory; ``POLICIES.make(name, **kwargs)`` builds one.
+
+``act``, ``crest_mlp``, ``diffusion``: fresh LeRobot policies built offline from ``data=`` (a BC
+data dict or LeRobot dataset stats), ``seed``, ``device``; further kwargs override the preset.
+``zero`` (``action_dim=7``); ``expert`` (``envs=``, ``task=``: the privileged scripted expert);
+``openvla_oft_remote`` (``url=``, ``instruction=``: an OpenVLA-OFT server); ``remote``
+(``url=``: a ``crest_train.policies.serve`` server). A miss raises ``ValueError("unknown
+policy '<name>'; known: ...")``.
+"""
 
 
 def _lerobot_factory(policy_type: str) -> Callable[..., Policy]:
@@ -52,6 +68,12 @@ def _lerobot_factory(policy_type: str) -> Callable[..., Policy]:
     return build
 
 
+for _name in LEROBOT_PRESETS:
+    POLICIES.register(_name, _lerobot_factory(_name))
+POLICIES.register("zero", ZeroPolicy)
+
+
+@POLICIES.register("expert")
 def _expert(**kwargs: Any) -> Policy:
     """The task's scripted expert bound to ``envs=`` (``task=`` defaults to the envs' task)."""
     from crest_train.policies.expert_policy import make_expert_policy
@@ -59,6 +81,7 @@ def _expert(**kwargs: Any) -> Policy:
     return make_expert_policy(**kwargs)
 
 
+@POLICIES.register("openvla_oft_remote")
 def _openvla_oft_remote(**kwargs: Any) -> Policy:
     """Client of an OpenVLA-OFT ``/act`` server (``url=``, ``instruction=``, LIBERO convention)."""
     from crest_train.policies.remote import OpenVLAOFTRemotePolicy
@@ -66,6 +89,7 @@ def _openvla_oft_remote(**kwargs: Any) -> Policy:
     return OpenVLAOFTRemotePolicy(**kwargs)
 
 
+@POLICIES.register("remote")
 def _remote(**kwargs: Any) -> Policy:
     """Client of a ``crest_train.policies.serve`` server (``url=``, raw convention)."""
     from crest_train.policies.remote import RemotePolicy
@@ -73,58 +97,18 @@ def _remote(**kwargs: Any) -> Policy:
     return RemotePolicy(**kwargs)
 
 
-POLICIES: dict[str, Callable[..., Policy]] = {
-    "act": _lerobot_factory("act"),
-    "crest_mlp": _lerobot_factory("crest_mlp"),
-    "diffusion": _lerobot_factory("diffusion"),
-    "expert": _expert,
-    "openvla_oft_remote": _openvla_oft_remote,
-    "remote": _remote,
-    "zero": ZeroPolicy,
-}
-
-
-def known_policies() -> list[str]:
-    """Sorted names of the registered policies."""
-    return sorted(POLICIES)
-
-
-def trainable_policies() -> list[str]:
-    """Sorted names of the policies BC can train (LeRobot types)."""
-    return sorted(LEROBOT_PRESETS)
-
-
-def make_policy(name: str, **kwargs: Any) -> Policy:
-    """Build a registered policy.
-
-    Args:
-        name: ``act``, ``crest_mlp``, ``diffusion`` (LeRobot types, built offline from
-            ``data=`` a BC data dict or LeRobot dataset stats; further kwargs override the
-            preset config, plus ``seed`` and ``device``), ``zero`` (``action_dim=7``),
-            ``expert`` (``envs=``, ``task=``: the privileged scripted expert),
-            ``openvla_oft_remote`` (``url=``, ``instruction=``: an OpenVLA-OFT server) or
-            ``remote`` (``url=``: a ``crest_train.policies.serve`` server).
-        **kwargs: Passed to the policy's factory.
-
-    Raises:
-        ValueError: ``name`` is not registered (the message lists the known names).
-    """
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; known: {', '.join(sorted(POLICIES))}")
-    return POLICIES[name](**kwargs)
-
-
 def load_policy(path: str, device: str | None = None) -> Policy:
     """A saved policy: ``ResidualPolicy`` if ``path/residual.json`` exists, else ``LeRobotPolicy``.
 
-    A ``LeRobotPolicy`` directory may be ours or LeRobot's.
+    A ``LeRobotPolicy`` directory may be ours or LeRobot's; a residual's base is loaded by this
+    same function.
     """
     from pathlib import Path
 
     if (Path(path) / "residual.json").exists():
         from crest_train.policies.residual import ResidualPolicy
 
-        return ResidualPolicy.load(path, device=device)
+        return ResidualPolicy.load(path, device=device, load_base=load_policy)
     from crest_train.policies.lerobot_policy import LeRobotPolicy
 
     return LeRobotPolicy.from_pretrained(path, device=device)
@@ -137,9 +121,7 @@ __all__ = [
     "Policy",
     "SMALL_ACT",
     "SMALL_DIFFUSION",
+    "TRAINABLE",
     "ZeroPolicy",
-    "known_policies",
     "load_policy",
-    "make_policy",
-    "trainable_policies",
 ]

@@ -1,6 +1,6 @@
 """``expert``: the task's scripted expert as a privileged Policy (the closed-loop control).
 
-``make_policy("expert", envs=envs, task="lift")`` binds one expert per env of the rollout's env
+``POLICIES.make("expert", envs=envs, task="lift")`` binds one expert per env of the rollout's env
 list; row i of every ``act`` batch is labelled from ``envs[i]``'s simulator state, not from the
 observation. It is the audit's expert control (what a perfect closed-loop policy scores from
 the same verified starts).
@@ -23,7 +23,7 @@ def make_expert_policy(
     Args:
         envs: The envs the rollout loop steps, in batch-row order.
         task: Registered task name; defaults to ``envs[0].task`` (all envs must share it).
-        **expert_kwargs: Passed to ``envs.experts.make_expert`` (e.g. ``params``, ``rng``).
+        **expert_kwargs: Passed to ``tasks.make_expert`` (e.g. ``params``, ``rng``).
 
     Returns:
         A ``ScriptedPolicy`` with ``policy_id`` ``expert-<task>``.
@@ -31,13 +31,13 @@ def make_expert_policy(
     Raises:
         ValueError: no envs, envs of another task, or no expert for ``task``.
     """
-    from crest_train.envs.experts import EXPERTS, make_expert
+    from crest_train.tasks import expert_tasks, has_expert, make_expert
 
     if not envs:
         raise ValueError("expert policy needs envs=[...] (the envs the rollout steps)")
     task = task or envs[0].task
-    if task not in EXPERTS:
-        raise ValueError(f"no expert for task {task!r}; known: {', '.join(sorted(EXPERTS))}")
+    if not has_expert(task):
+        raise ValueError(f"no expert for task {task!r}; known: {', '.join(expert_tasks())}")
     other = sorted({e.task for e in envs if getattr(e, "task", task) != task})
     if other:
         raise ValueError(f"expert for task {task!r} bound to envs of task(s) {other}")

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from crest_train.policies.base import ObservationBatch
-from crest_train.policies.bc import compute_stats
+from crest_train.policies.stats import compute_stats
 
 STATE_KEY = "observation.state"
 ENV_KEY = "observation.environment_state"

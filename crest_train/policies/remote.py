@@ -110,7 +110,7 @@ def libero_state(state: np.ndarray) -> np.ndarray:
 
     Args:
         state: float (..., >= 9): EEF position (3, metres), EEF quaternion xyzw (4), gripper
-            finger qpos (2, metres), the layout of ``envs.tasks.ROBOT_STATE_KEYS``.
+            finger qpos (2, metres), the layout of ``envs.spec.ROBOT_STATE_KEYS``.
 
     Returns:
         float64 (..., 8): position (3), axis-angle (3, radians), gripper qpos (2).

@@ -12,13 +12,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from crest_train.policies.base import ObservationBatch
+from crest_train.policies.base import ObservationBatch, Policy
 
 OBS_KEYS = ("observation.state", "observation.environment_state")
 """Observation arrays the residual reads, concatenated in this order."""
@@ -159,15 +160,22 @@ class ResidualPolicy:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, device: str | None = None) -> ResidualPolicy:
-        """Load a directory written by :meth:`save` (the base through ``load_policy``)."""
-        from safetensors.torch import load_file
+    def load(
+        cls, path: str | Path, device: str | None = None, *, load_base: Callable[..., Policy]
+    ) -> ResidualPolicy:
+        """Load a directory written by :meth:`save`.
 
-        from crest_train.policies import load_policy
+        Args:
+            path: the directory.
+            device: torch device of the base (None: the base's default).
+            load_base: ``(path, device=) -> Policy`` that loads ``path/base``
+                (``crest_train.policies.load_policy``, which dispatches on the format).
+        """
+        from safetensors.torch import load_file
 
         path = Path(path)
         meta = json.loads((path / MARKER).read_text())
         net = ResidualNet(meta["obs_dim"], meta["action_dim"], meta["hidden"])
         net.load_state_dict(load_file(str(path / WEIGHTS)))
-        base = load_policy(str(path / meta["base"]), device=device)
+        base = load_base(str(path / meta["base"]), device=device)
         return cls(base, net, meta["scale"], tuple(meta["obs_keys"]))

@@ -559,7 +559,7 @@ def resolve_policy(spec: str, device: str | None = None) -> Any:
     Raises:
         ServeError: neither a directory nor a buildable registry name.
     """
-    from crest_train.policies import POLICIES, load_policy, make_policy
+    from crest_train.policies import POLICIES, load_policy
 
     if Path(spec).is_dir():
         return load_policy(spec, device=device)
@@ -567,14 +567,14 @@ def resolve_policy(spec: str, device: str | None = None) -> Any:
         raise ServeError(f"--policy {spec!r} cannot be served: {NOT_SERVABLE[spec]}")
     if spec in POLICIES:
         try:
-            return make_policy(spec)
+            return POLICIES.make(spec)
         except TypeError as exc:
             raise ServeError(
                 f"--policy {spec!r} cannot be built without arguments: {exc}"
             ) from None
     raise ServeError(
         f"--policy {spec!r} is neither a checkpoint directory nor a registry name "
-        f"(known: {', '.join(sorted(POLICIES))})"
+        f"(known: {', '.join(POLICIES.known())})"
     )
 
 

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from crest_train.envs.experts.common import servo
 from crest_train.states.demo import Demo
 from crest_train.states.replay import start_demo
+from crest_train.tasks.control import servo
 
 
 @dataclass(frozen=True)

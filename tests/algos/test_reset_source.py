@@ -1,4 +1,4 @@
-"""The reset source: sigma distributions, specs, fragility weights, replay buffer, apply, DART."""
+"""The reset source: sigma distributions, specs, fragility weights, apply, DART."""
 
 import json
 from dataclasses import replace
@@ -7,23 +7,20 @@ import numpy as np
 import pytest
 import torch
 
-from crest_train.algos import make_algo
+from crest_train.algos import ALGOS
 from crest_train.algos.base import StageContext
-from crest_train.algos.dart import DART
+from crest_train.algos.dart import DART, DartConfig
 from crest_train.config import AlgoConfig
 from crest_train.states.candidates import Candidate
-from crest_train.states.perturbations import make_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
 from crest_train.states.reset_source import (
+    SIGMA_DISTS,
     ResetSource,
-    ResetSpec,
     fragility_from_rows,
     fragility_key,
     fragility_weights,
-    known_sigma_dists,
-    make_sigma_dist,
     sigma_dist_from_cfg,
     source_from_cfg,
-    weighted_sampler_cls,
 )
 from crest_train.states.seeds import stable_seed
 
@@ -36,44 +33,55 @@ def fake(task: str, demo: str, phase: float, state=None) -> Candidate:
 
 
 RESETS = [fake("lift", "d0", 0.5), fake("lift", "d1", 0.5), fake("lift", "d0", 0.75)]
-CHOICE = make_sigma_dist("choice", values=[0.0, 0.01, 0.03])
+CHOICE = SIGMA_DISTS.make("choice", values=[0.0, 0.01, 0.03])
 
 
 # -- sigma distributions ----------------------------------------------------------------------
 
 
 def test_unknown_sigma_dist_lists_known():
-    assert known_sigma_dists() == ["choice", "log_uniform", "uniform"]
-    with pytest.raises(ValueError, match="unknown sigma distribution 'foo'; known: choice, log_"):
-        make_sigma_dist("foo")
+    assert {"choice", "log_uniform", "uniform"} <= set(SIGMA_DISTS.known())
+    with pytest.raises(ValueError) as err:
+        SIGMA_DISTS.make("foo")
+    assert str(err.value) == f"unknown sigma distribution 'foo'; known: {', '.join(SIGMA_DISTS)}"
+
+
+@pytest.mark.parametrize("name", SIGMA_DISTS.known())
+def test_every_sigma_dist_draws_in_bounds_and_rebuilds_from_params(name):
+    params = {"values": [0.0, 0.01, 0.03]} if name == "choice" else {"low": 0.01, "high": 0.05}
+    dist = SIGMA_DISTS.make(name, **params)
+    xs = [dist.sample(np.random.default_rng(i)) for i in range(50)]
+    assert all(dist.low <= x <= dist.high for x in xs) and len(set(xs)) > 1
+    assert xs == [dist.sample(np.random.default_rng(i)) for i in range(50)]  # seeded
+    assert SIGMA_DISTS.make(name, **dist.params()) == dist  # the recorded params rebuild it
 
 
 def test_choice_reproduces_rng_choice_stream():
     values = [0.0, 0.01, 0.03, 0.1]
     a, b = np.random.default_rng(7), np.random.default_rng(7)
-    dist = make_sigma_dist("choice", values=values)
+    dist = SIGMA_DISTS.make("choice", values=values)
     got = [dist.sample(a) for _ in range(50)]
     assert got == [float(b.choice(values)) for _ in range(50)]
     assert set(got) <= set(values) and a.random() == b.random()  # same stream position after
 
 
 def test_uniform_and_log_uniform_supports_and_seeds():
-    uni = make_sigma_dist("uniform", low=0.02, high=0.05)
+    uni = SIGMA_DISTS.make("uniform", low=0.02, high=0.05)
     xs = np.array([uni.sample(np.random.default_rng(i)) for i in range(500)])
     assert ((xs >= 0.02) & (xs < 0.05)).all() and xs.std() > 0.005
     assert uni.sample(np.random.default_rng(3)) == uni.sample(np.random.default_rng(3))
-    assert make_sigma_dist("uniform", low=0.04, high=0.04).sample(np.random.default_rng(0)) == 0.04
+    assert SIGMA_DISTS.make("uniform", low=0.04, high=0.04).sample(np.random.default_rng(0)) == 0.04
 
-    log = make_sigma_dist("log_uniform", low=1e-3, high=1e-1, p_zero=0.25)
+    log = SIGMA_DISTS.make("log_uniform", low=1e-3, high=1e-1, p_zero=0.25)
     rng = np.random.default_rng(0)
     ys = np.array([log.sample(rng) for _ in range(4000)])
     pos = ys[ys > 0]
     assert ((pos >= 1e-3) & (pos <= 1e-1)).all()
     assert abs((ys == 0).mean() - 0.25) < 0.03  # p_zero
     assert abs(np.median(np.log10(pos)) - (-2.0)) < 0.1  # log-uniform: median at the log-midpoint
-    never = make_sigma_dist("log_uniform", low=1e-3, high=1e-1)
+    never = SIGMA_DISTS.make("log_uniform", low=1e-3, high=1e-1)
     assert all(never.sample(np.random.default_rng(i)) > 0 for i in range(100))
-    always = make_sigma_dist("log_uniform", low=1e-3, high=1e-1, p_zero=1.0)
+    always = SIGMA_DISTS.make("log_uniform", low=1e-3, high=1e-1, p_zero=1.0)
     assert all(always.sample(np.random.default_rng(i)) == 0.0 for i in range(100))
 
 
@@ -90,7 +98,7 @@ def test_uniform_and_log_uniform_supports_and_seeds():
 )
 def test_sigma_dist_rejects_bad_params(name, params):
     with pytest.raises(ValueError, match=name):
-        make_sigma_dist(name, **params)
+        SIGMA_DISTS.make(name, **params)
 
 
 def test_sigma_dist_from_cfg():
@@ -102,7 +110,6 @@ def test_sigma_dist_from_cfg():
 @pytest.mark.parametrize(
     "kwargs, field",
     [
-        ({"reset_sigma_dist": "gauss"}, "algo.reset_sigma_dist"),
         ({"reset_sigma_range": [0.2, 0.1]}, "algo.reset_sigma_range"),
         ({"reset_sigma_range": [0.1]}, "algo.reset_sigma_range"),
         ({"reset_sigma_dist": "log_uniform"}, "algo.reset_sigma_range"),  # default low is 0
@@ -119,7 +126,7 @@ def test_config_checks(kwargs, field):
 
 def test_specs_cycle_and_are_seeded():
     src = ResetSource(RESETS, "robot_joint", CHOICE, seed=4)
-    specs = src.specs(7)
+    specs = [src.spec(i) for i in range(7)]
     assert [s.candidate for s in specs] == [0, 1, 2, 0, 1, 2, 0]
     assert [s.index for s in specs] == list(range(7))
     assert specs[2].state_id == "lift/d0/tau0.75" and specs[2].phase == 0.75
@@ -128,15 +135,15 @@ def test_specs_cycle_and_are_seeded():
     for s in specs:  # sigma from the per-index generator
         assert s.sigma == CHOICE.sample(np.random.default_rng(stable_seed(4, s.index, "sigma")))
     # same arguments, same specs bitwise; another seed, other seeds
-    assert ResetSource(RESETS, "robot_joint", CHOICE, seed=4).specs(7) == specs
-    other = ResetSource(RESETS, "robot_joint", CHOICE, seed=5).specs(7)
-    assert all(a.seed != b.seed for a, b in zip(specs, other, strict=True))
-    # the dataset protocol
-    assert len(src) == 3 and src[5] == specs[5] and src[-1] == src[2]
-    assert list(src) == specs[:3]
-    recs = src.to_records(4)
-    assert json.loads(json.dumps(recs)) == recs
-    assert recs[1] == {
+    again = ResetSource(RESETS, "robot_joint", CHOICE, seed=4)
+    assert [again.spec(i) for i in range(7)] == specs
+    other = ResetSource(RESETS, "robot_joint", CHOICE, seed=5)
+    assert all(s.seed != other.spec(s.index).seed for s in specs)
+    with pytest.raises(IndexError):
+        src.spec(-1)
+    rec = specs[1].record()
+    assert json.loads(json.dumps(rec)) == rec
+    assert rec == {
         "index": 1,
         "candidate": 1,
         "state_id": "lift/d1/tau0.5",
@@ -211,12 +218,13 @@ def test_weighted_specs_follow_the_weights():
     w = np.array([0.6, 0.1, 0.3])
     src = ResetSource(RESETS, "robot_joint", CHOICE, seed=2, weights=w * 10)  # normalised
     np.testing.assert_allclose(src.weights, w)
-    specs = src.specs(3000)
+    specs = [src.spec(i) for i in range(3000)]
     freq = np.bincount([s.candidate for s in specs], minlength=3) / 3000
     assert np.abs(freq - w).max() < 0.03
-    assert ResetSource(RESETS, "robot_joint", CHOICE, seed=2, weights=w).specs(50) == specs[:50]
+    same = ResetSource(RESETS, "robot_joint", CHOICE, seed=2, weights=w)
+    assert [same.spec(i) for i in range(50)] == specs[:50]
     # sigma and seed do not depend on the state draw
-    plain = ResetSource(RESETS, "robot_joint", CHOICE, seed=2).specs(50)
+    plain = [ResetSource(RESETS, "robot_joint", CHOICE, seed=2).spec(i) for i in range(50)]
     assert [(s.sigma, s.seed) for s in plain] == [(s.sigma, s.seed) for s in specs[:50]]
 
 
@@ -229,66 +237,12 @@ def test_source_from_cfg_weights_need_fragility():
     assert source_from_cfg(AlgoConfig(), RESETS, 0, {"lift/0.5": 1.0}).weights is None
 
 
-# -- replay buffer ------------------------------------------------------------------------------
-
-
-def test_replay_buffer_parts_and_reproducible_sampling():
-    from torchrl.data import (
-        LazyTensorStorage,
-        SamplerWithoutReplacement,
-        TensorDictReplayBuffer,
-        TensorDictRoundRobinWriter,
-    )
-
-    src = ResetSource(RESETS, "robot_joint", CHOICE, seed=4)
-    rb = src.to_replay_buffer(8, generator=torch.Generator().manual_seed(1))
-    assert isinstance(rb, TensorDictReplayBuffer) and len(rb) == 8
-    assert isinstance(rb.storage, LazyTensorStorage) and rb.storage.max_size == 8
-    assert isinstance(rb.sampler, SamplerWithoutReplacement)
-    assert isinstance(rb.writer, TensorDictRoundRobinWriter)
-    batch = rb.sample(8)
-    assert sorted(batch["reset_index"].tolist()) == list(range(8))  # one epoch, no repeats
-    assert batch["sigma"].dtype == torch.float64 and batch["seed"].dtype == torch.int64
-    again = src.to_replay_buffer(8, generator=torch.Generator().manual_seed(1)).sample(8)
-    assert torch.equal(batch["reset_index"], again["reset_index"])
-    specs = src.specs(8)
-    for row in batch.unbind(0):  # every sampled row is the spec of its index
-        assert src.spec_from_row(row) == specs[int(row["reset_index"])]
-    # the default generator is seeded from the source's seed
-    a = src.to_replay_buffer(8).sample(8)["reset_index"]
-    assert torch.equal(a, src.to_replay_buffer(8).sample(8)["reset_index"])
-
-
-def test_weighted_replay_buffer_samples_by_weight():
-    from torchrl.data.replay_buffers.samplers import Sampler
-
-    w = np.array([0.6, 0.1, 0.3])
-    src = ResetSource(RESETS, "robot_joint", CHOICE, seed=4, weights=w)
-    rb = src.to_replay_buffer(7, generator=torch.Generator().manual_seed(0))
-    assert isinstance(rb.sampler, weighted_sampler_cls()) and isinstance(rb.sampler, Sampler)
-    table = src.to_table(7)  # states cycled 0,1,2,0,1,2,0: rows of state j share w_j
-    assert table["candidate"].tolist() == [0, 1, 2, 0, 1, 2, 0]
-    np.testing.assert_allclose(table["weight"].numpy()[:3], [0.6 / 3, 0.1 / 2, 0.3 / 2])
-    batch = rb.sample(4000)
-    cand = batch["candidate"].numpy()
-    assert np.abs(np.bincount(cand, minlength=3) / 4000 - w).max() < 0.03
-    np.testing.assert_allclose(batch["sample_probability"][cand == 1].numpy(), 0.1 / 2)
-    # re-weighting in place: only the rows of state 1 remain
-    rb.update_priority(torch.arange(7), (table["candidate"] == 1).double())
-    assert set(rb.sample(50)["candidate"].tolist()) == {1}
-    b1 = src.to_replay_buffer(7, generator=torch.Generator().manual_seed(0)).sample(64)
-    b2 = src.to_replay_buffer(7, generator=torch.Generator().manual_seed(0)).sample(64)
-    assert torch.equal(b1["reset_index"], b2["reset_index"])
-    with pytest.raises(ValueError, match="cover every state"):
-        src.to_replay_buffer(2)
-
-
 # -- apply on the real simulator ------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
 def lift():
-    from crest_train.envs import make_env
+    from crest_train.tasks import make_env
 
     env = make_env("lift")
     cands = []
@@ -303,7 +257,7 @@ def lift():
 
 def test_apply_restores_and_perturbs_deterministically(lift):
     env, cands = lift
-    src = ResetSource(cands, "robot_joint", make_sigma_dist("choice", values=[0.05]), seed=3)
+    src = ResetSource(cands, "robot_joint", SIGMA_DISTS.make("choice", values=[0.05]), seed=3)
     spec = src.spec(1)
     assert spec.candidate == 1 and spec.sigma == 0.05
     env.restore(cands[1].state)
@@ -317,18 +271,11 @@ def test_apply_restores_and_perturbs_deterministically(lift):
     assert np.abs(q1[idx] - clean[idx]).max() > 1e-3
     # exactly the family with the recorded seed
     env.restore(cands[1].state)
-    make_perturbation("robot_joint")(env, 0.05, np.random.default_rng(stable_seed(3, 1, "reset")))
+    PERTURBATIONS.get("robot_joint")(env, 0.05, np.random.default_rng(stable_seed(3, 1, "reset")))
     np.testing.assert_array_equal(env.qpos(), q1)
     # sigma 0: the state itself, bitwise
     assert src.apply(env, replace(spec, sigma=0.0)) == {}
     np.testing.assert_array_equal(env.qpos(), clean)
-    # a sampled buffer row applies like its spec
-    row = src.to_replay_buffer(4).sample(1)[0]
-    src.apply(env, row)
-    qr = env.qpos().copy()
-    src.apply(env, src.spec(int(row["reset_index"])))
-    np.testing.assert_array_equal(env.qpos(), qr)
-    assert isinstance(src.spec_from_row(row), ResetSpec)
 
 
 # -- the stages draw from the source --------------------------------------------------------------
@@ -336,10 +283,10 @@ def test_apply_restores_and_perturbs_deterministically(lift):
 
 @pytest.fixture(scope="module")
 def ctx():
-    from crest_train.app import verified_set
     from crest_train.datasets.generate import bc_arrays, generate_demos
-    from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
-    from crest_train.envs.experts import make_expert
+    from crest_train.envs import ENV_STATE_KEY, STATE_KEY
+    from crest_train.states.verified import verified_set
+    from crest_train.tasks import make_env, make_expert
 
     demos = generate_demos(
         lambda: make_env("lift"), make_expert("lift"), 2, seed=11, progress=False
@@ -362,7 +309,7 @@ class OldDART(DART):
     def collect(self, ctx):
         cfg = self.cfg
         env = ctx.make_env()
-        perturb = make_perturbation(cfg.reset_family)
+        perturb = PERTURBATIONS.get(cfg.reset_family)
         rng = np.random.default_rng(stable_seed(ctx.seed, self.name))
         parts: dict = {}
         self.draws = []
@@ -384,12 +331,12 @@ class OldDART(DART):
 def test_default_dart_is_unchanged(ctx):
     # several sigmas (0 among them) and action noise: the sigma draws and the action noise
     # share the stage's stream, so any change of draw order would show in the data
-    cfg = AlgoConfig(
+    cfg = DartConfig(
         n_episodes=5, reset_sigmas=[0.0, 0.01, 0.03, 0.1], action_noise=0.1, buffer_steps=5
     )
     old = OldDART(cfg)
     ref, _ = old.collect(ctx)
-    new = make_algo("dart", cfg)
+    new = ALGOS.make("dart", cfg)
     data, budget = new.collect(ctx)
     assert set(data) == set(ref) and budget["episodes"] == 5
     for k in ref:
@@ -403,8 +350,8 @@ def test_train_puts_resets_in_info(ctx, monkeypatch):
     import crest_train.policies.bc as bc
 
     monkeypatch.setattr(bc, "train_bc", lambda *a, **k: [0.0])
-    cfg = AlgoConfig(n_episodes=2, reset_sigmas=[0.03], action_noise=0.0, buffer_steps=2)
-    result = make_algo("dart", cfg).train(ctx)
+    cfg = DartConfig(n_episodes=2, reset_sigmas=[0.03], action_noise=0.0, buffer_steps=2)
+    result = ALGOS.make("dart", cfg).train(ctx)
     assert [r["index"] for r in result.info["resets"]] == [0, 1]
     assert all(isinstance(v, int | float) for v in result.budget.values())
     json.dumps(result.info)
@@ -412,7 +359,7 @@ def test_train_puts_resets_in_info(ctx, monkeypatch):
 
 def test_dart_with_range_and_fragility_weights(ctx):
     frag = {fragility_key("lift", 0.5): 1.0, fragility_key("lift", 0.75): 0.0}
-    cfg = AlgoConfig(
+    cfg = DartConfig(
         n_episodes=3,
         reset_sigma_dist="uniform",
         reset_sigma_range=[0.01, 0.02],
@@ -422,9 +369,9 @@ def test_dart_with_range_and_fragility_weights(ctx):
         buffer_steps=2,
     )
     with pytest.raises(ValueError, match="fragility"):
-        make_algo("dart", cfg).collect(ctx)
+        ALGOS.make("dart", cfg).collect(ctx)
     wctx = replace(ctx, fragility=frag)
-    algo = make_algo("dart", cfg)
+    algo = ALGOS.make("dart", cfg)
     algo.collect(wctx)
     src = source_from_cfg(cfg, ctx.resets, ctx.seed, frag)
     assert [r["candidate"] for r in algo.last_resets] == [src.candidate_index(i) for i in range(3)]

@@ -8,8 +8,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from crest_train.algos import make_algo
-from crest_train.algos.base import StageContext
+from crest_train.algos import ALGOS
 from crest_train.algos.residual_ppo import (
     SigmaCurriculum,
     build_actor,
@@ -17,19 +16,13 @@ from crest_train.algos.residual_ppo import (
     make_collector,
     make_residual_env,
 )
-from crest_train.app import verified_set
-from crest_train.config import AlgoConfig
-from crest_train.datasets.generate import bc_arrays, generate_demos
-from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
-from crest_train.envs.experts import make_expert
-from crest_train.policies import load_policy, make_policy
-from crest_train.policies.bc import train_bc
+from crest_train.algos.residual_rl import ResidualRLConfig
+from crest_train.policies import load_policy
 from crest_train.policies.residual import ResidualPolicy
 
 torch.set_num_threads(1)
 
-CFG = AlgoConfig(
-    name="residual_rl",
+CFG = ResidualRLConfig(
     reset_sigmas=[0.03, 0.0, 0.01],  # levels are sorted: 0, 0.01, 0.03
     buffer_steps=5,
     rl_frames=240,
@@ -41,36 +34,20 @@ CFG = AlgoConfig(
 
 
 @pytest.fixture(scope="module")
-def ctx():
-    demos = generate_demos(
-        lambda: make_env("lift"), make_expert("lift"), 2, seed=21, progress=False
-    )
-    env = make_env("lift")
-    _, _, resets = verified_set(env, demos, [0.5, 0.75], 10, progress=False)
-    data = bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY))
-    policy = make_policy("crest_mlp", data=data, seed=0)
-    train_bc(policy, data, steps=50, batch_size=64, seed=0, progress=False)
-    return StageContext(
-        policy=policy,
-        resets=resets,
-        make_env=lambda: make_env("lift"),
-        expert=None,  # unused: the reward is the predicate
-        demo_data=data,
-        seed=3,
-        progress=False,
-    )
+def ctx(lift_context):
+    return lift_context(2, 21, 3, bc_steps=50, expert=False)[0]  # the reward is the predicate
 
 
 @pytest.fixture(scope="module")
 def result(ctx):
-    return make_algo("residual_rl", CFG).train(ctx)
+    return ALGOS.make("residual_rl", CFG).train(ctx)
 
 
 def test_config_validates_rl_fields():
     with pytest.raises(ValueError, match="algo.ppo_minibatch"):
-        AlgoConfig(ppo_minibatch=0)
+        ResidualRLConfig(ppo_minibatch=0)
     with pytest.raises(ValueError, match="algo.curriculum_threshold"):
-        AlgoConfig(curriculum_threshold=1.5)
+        ResidualRLConfig(curriculum_threshold=1.5)
 
 
 def test_first_action_is_the_frozen_policy(ctx):
@@ -123,14 +100,14 @@ def test_curriculum_advances_at_threshold_zero(result):
 def test_curriculum_stays_at_first_level_above_one(ctx):
     cfg = replace(CFG, rl_frames=160)
     cfg.curriculum_threshold = 1.01  # past the config's [0, 1] check: no rate reaches it
-    trace = make_algo("residual_rl", cfg).train(ctx).info["curriculum"]
+    trace = ALGOS.make("residual_rl", cfg).train(ctx).info["curriculum"]
     assert [t["sigma"] for t in trace] == [0.0, 0.0]
     assert not any(t["advanced"] for t in trace)
 
 
 @pytest.mark.slow
 def test_same_seed_is_bitwise_identical(result, ctx):
-    again = make_algo("residual_rl", CFG).train(ctx)
+    again = ALGOS.make("residual_rl", CFG).train(ctx)
     a, b = result.policy.net.state_dict(), again.policy.net.state_dict()
     assert a.keys() == b.keys()
     for k in a:
@@ -155,6 +132,8 @@ def test_save_load_round_trip_and_second_stage_continues(result, ctx, tmp_path):
         np.testing.assert_array_equal(loaded.act(obs), a)
         env.step(a[0].astype(np.float64))
     # a second residual stage keeps training the same residual on the same base (no nesting)
-    second = make_algo("residual_rl", replace(CFG, rl_frames=80)).train(replace(ctx, policy=loaded))
+    second = ALGOS.make("residual_rl", replace(CFG, rl_frames=80)).train(
+        replace(ctx, policy=loaded)
+    )
     assert second.policy is loaded and not isinstance(second.policy.base, ResidualPolicy)
     assert second.policy.policy_id != result.policy.policy_id

@@ -1,28 +1,24 @@
 """Branching arms from one base, resume of a multi-stage run, and multirun collection."""
 
 import json
-import os
 import shutil
 import subprocess
 import sys
 
 import pytest
 
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+from tests import runs
+
+ENV = runs.ENV
 TINY = [
-    "+experiment=smoke",
+    *runs.TINY,
     "audit=thin",
     "demos.n_train=4",
     "demos.n_audit=2",
-    "audit.phases=[0.75]",
     "audit.sigmas=[0.03]",
-    "audit.official_starts=2",
-    "audit.n_envs=2",
     "policy.bc_steps=60",
-    "algo.n_episodes=3",
-    "algo.finetune_steps=20",
-    "progress=false",
 ]
+TWINS = "arms=[{algo:dart},{algo:dart,resets:initial_states}]"
 
 
 def _run(args, timeout=900, flags=()):
@@ -44,7 +40,7 @@ def _rows(path):
 @pytest.mark.slow
 def test_arms_branch_from_one_base_and_resume(tmp_path):
     run_dir = tmp_path / "run"
-    _run(["arms=[dart,dart_twin]", "stages=2", f"hydra.run.dir={run_dir}"])
+    _run([TWINS, "stages=2", f"hydra.run.dir={run_dir}"])
     info = json.loads((run_dir / "run_info.json").read_text())
     arms = ["dart", "dart_twin"]
     assert info["stages"] == ["0_base"] + [f"{i}_{a}" for a in arms for i in (1, 2)]
@@ -78,7 +74,7 @@ def test_arms_branch_from_one_base_and_resume(tmp_path):
         f.unlink()
     kept = [x for x in before if json.loads(x)["stage"] != "2_dart_twin"]
     (run_dir / "rows.jsonl").write_text("\n".join(kept) + "\n")
-    _run(["arms=[dart,dart_twin]", "stages=2", f"hydra.run.dir={run_dir}"])
+    _run([TWINS, "stages=2", f"hydra.run.dir={run_dir}"])
     assert _rows(run_dir / "rows.jsonl") == before  # round 2 redone bitwise
     assert (ckpts / "1_dart_twin").stat().st_mtime_ns == mtime  # round 1 reloaded, not retrained
 

@@ -5,27 +5,19 @@ gripper (``policy=openvla_oft_remote`` against ``--convention libero``).
 """
 
 import json
-import os
 import subprocess
 import sys
 
 import pytest
 
+from tests import runs
+
 SMALL = [
+    *runs.SMALL_AUDIT,
     "audit=thin",  # protocol parity needs no extra oracles / controls (CI time)
-    "demos.n_train=4",
-    "demos.n_audit=2",
-    "policy.bc_steps=100",
-    "audit.phases=[0.5,0.75]",
-    "audit.sigmas=[0.03]",
-    "audit.n_seeds=1",
-    "audit.buffer_steps=15",
-    "audit.official_starts=3",
     "audit.n_envs=3",
-    "wandb.mode=disabled",
-    "progress=false",
 ]
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+ENV = runs.ENV
 
 
 def _run(run_dir, *overrides, rc=0):

@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from crest_train.app import make_task_env, prepare_demos
 from crest_train.config import Config, DemoConfig, TaskConfig
+from crest_train.datasets.prepare import prepare_demos
+from crest_train.taskrun import make_task_env
 
 
 def _cfg(task="lift", **demos) -> Config:
@@ -16,8 +17,9 @@ def _cfg(task="lift", **demos) -> Config:
 
 def _prepare(cfg, run_dir: Path):
     run_dir.mkdir()
-    task = cfg.task.tasks[0]
-    return prepare_demos(cfg, task, lambda: make_task_env(task, 0), run_dir, progress=False)
+    task = cfg.task.name
+    make_env = lambda: make_task_env(task, cfg.task.horizon)  # noqa: E731
+    return prepare_demos(cfg.demos, task, make_env, run_dir, cfg.task.horizon, progress=False)
 
 
 @pytest.fixture(scope="module")

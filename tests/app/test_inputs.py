@@ -8,12 +8,11 @@ import h5py
 import numpy as np
 import pytest
 
-from crest_train.app import read_checked_demos
 from crest_train.datasets.generate import generate_demos
+from crest_train.datasets.prepare import read_checked_demos
 from crest_train.datasets.robomimic_hdf5 import write_demos
-from crest_train.envs import make_env
-from crest_train.envs.experts import make_expert
 from crest_train.errors import InputError
+from crest_train.tasks import make_env, make_expert
 
 
 @pytest.fixture(scope="module")

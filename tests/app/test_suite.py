@@ -7,20 +7,10 @@ import sys
 
 import pytest
 
+from tests import runs
+
 TASKS = ("lift", "stack", "pick_place_can", "door")
-TINY = [
-    "+experiment=smoke",
-    "task=suite_default",
-    "demos.n_train=3",
-    "demos.n_audit=1",
-    "audit.phases=[0.75]",
-    "audit.official_starts=2",
-    "audit.n_envs=2",
-    "policy.bc_steps=50",
-    "algo.n_episodes=3",
-    "algo.finetune_steps=20",
-    "progress=false",
-]
+TINY = [*runs.TINY, "task=suite_default"]
 
 
 @pytest.mark.slow

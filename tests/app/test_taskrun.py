@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from crest_train.app import TaskRun, make_task_env
+from crest_train.taskrun import TaskRun, make_task_env
 
 
 def test_envs_are_lazy_and_rebuilt_after_release(tmp_path: Path):

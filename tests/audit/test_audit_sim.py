@@ -7,12 +7,11 @@ from crest_train.audit.auditor import AuditPlan, audit_jobs, run_and_record
 from crest_train.audit.rollout import run_jobs
 from crest_train.audit.rows import RowWriter, read_rows
 from crest_train.datasets.generate import generate_demos
-from crest_train.envs import make_env
-from crest_train.envs.experts import make_expert
 from crest_train.policies.scripted import ScriptedPolicy
 from crest_train.policies.zero import ZeroPolicy
 from crest_train.states.candidates import build_candidates, subset_hash, verify
-from crest_train.states.perturbations import make_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
+from crest_train.tasks import make_env, make_expert
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +43,7 @@ def test_robot_joint_touches_only_arm_qpos(setup):
     env = envs[0]
     env.restore(cands[2].state)
     q0, v0 = env.qpos(), env.sim.data.qvel.copy()
-    m = make_perturbation("robot_joint")(env, 0.03, np.random.default_rng(0))
+    m = PERTURBATIONS.get("robot_joint")(env, 0.03, np.random.default_rng(0))
     dq = env.qpos() - q0
     arm = np.asarray(env.arm_qpos_indices)
     other = np.setdiff1d(np.arange(dq.size), arm)
@@ -125,8 +124,8 @@ def test_full_horizon_control_jobs_rerun_clean_and_upper_sigma(setup):
 
 
 def test_perturbed_official_starts_change_only_the_start(setup):
-    from crest_train.app import official_starts
     from crest_train.audit.auditor import official_start_jobs
+    from crest_train.states.verified import official_starts
 
     _, envs, _, _ = setup
     starts = official_starts(envs[0], 2, 100_000)

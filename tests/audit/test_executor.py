@@ -30,11 +30,11 @@ from crest_train.audit.executor import (
 )
 from crest_train.audit.rollout import Job, run_jobs
 from crest_train.datasets.generate import bc_arrays, generate_demos
-from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
-from crest_train.envs.experts import make_expert
-from crest_train.policies import make_policy
+from crest_train.envs import ENV_STATE_KEY, STATE_KEY
+from crest_train.policies import POLICIES
 from crest_train.policies.bc import train_bc
 from crest_train.states.candidates import build_candidates
+from crest_train.tasks import make_env, make_expert
 
 torch.set_num_threads(1)
 
@@ -66,7 +66,7 @@ def setup():
     envs = [make_env("lift") for _ in range(N_ENVS)]
     cands = build_candidates(envs[0], demos, [0.6, 0.8], progress=False)
     data = bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY))
-    policy = make_policy("crest_mlp", data=data, seed=0)
+    policy = POLICIES.make("crest_mlp", data=data, seed=0)
     train_bc(policy, data, steps=200, batch_size=64, progress=False)
     plan = AuditPlan(cands, "robot_joint", [0.05], 1, 5, 0, "h")
     good = audit_jobs(plan, "s", policy.policy_id)
@@ -179,7 +179,7 @@ def test_make_env_pool_names():
 
 def test_stock_stepping_gives_the_fast_rows(setup, serial_rows):
     """``task.fast_step=false`` (robosuite's own substep loop) writes the default's rows."""
-    from crest_train.app import make_task_env
+    from crest_train.taskrun import make_task_env
 
     envs, policy, jobs = setup
     assert envs[0].fast_step  # the default

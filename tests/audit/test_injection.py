@@ -4,8 +4,6 @@ import numpy as np
 import pytest
 
 from crest_train.datasets.generate import generate_demos
-from crest_train.envs import make_env
-from crest_train.envs.experts import make_expert
 from crest_train.states.candidates import Candidate, build_candidates, verify
 from crest_train.states.injection import (
     CONSTRUCTIONS,
@@ -17,6 +15,7 @@ from crest_train.states.injection import (
     repaired_without,
     replay_prefix,
 )
+from crest_train.tasks import make_env, make_expert
 from scripts.measure_injection import main
 
 PHASES = [0.25, 0.75]
@@ -51,8 +50,11 @@ def door():
 
 
 def _pairs(setup, construction):
-    _, _, cands = setup
-    return list(zip(cands[construction], cands["replay"], strict=True))
+    """(constructed, replayed) candidates, one per (demo, phase); never empty."""
+    _, demos, cands = setup
+    pairs = list(zip(cands[construction], cands["replay"], strict=True))
+    assert len(pairs) == len(demos) * len(PHASES) > 0
+    return pairs
 
 
 def test_unknown_construction_lists_known_names(lift):

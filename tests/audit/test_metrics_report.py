@@ -3,7 +3,8 @@ import json
 import pytest
 
 from crest_train.audit.metrics import run_metrics, stage_metrics
-from crest_train.audit.report import build_report
+from crest_train.audit.report import audit_bounds, build_report
+from crest_train.config import AuditConfig
 
 
 def _rows(stage, counts, n, official=(9, 10)):
@@ -131,6 +132,27 @@ def test_build_report_from_rows_alone(tmp_path):
     assert f"{m['per_stage']['1_dart']['auc']:.3f}" in md
     assert json.loads((tmp_path / "metrics.json").read_text())["stages"] == ["0_base", "1_dart"]
     assert (tmp_path / "r_sigma.png").stat().st_size > 1000
+
+
+def test_audit_bounds_config_json_then_run_info_then_defaults(tmp_path):
+    assert audit_bounds(tmp_path, {}) == (AuditConfig.auc_upper, AuditConfig.clean_tol)
+    old = {"audit": {"auc_upper": 0.1, "clean_tol": 0.05}}  # an older record's run_info.json
+    assert audit_bounds(tmp_path, old) == (0.1, 0.05)
+    saved = {"audit": {"auc_upper": 0.01, "clean_tol": 0.04, "sigmas": [0.01]}, "seed": 0}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert audit_bounds(tmp_path, old) == (0.01, 0.04)
+    (tmp_path / "config.json").write_text(json.dumps({"audit": {"clean_tol": 0.04}}))
+    assert audit_bounds(tmp_path, old) == (0.1, 0.04)
+
+
+def test_build_report_reads_bounds_from_config_json(tmp_path):
+    rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.1: 3}, 20)
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "run_info.json").write_text(json.dumps({"audit": {"auc_upper": 0.03}}))
+    (tmp_path / "config.json").write_text(json.dumps({"audit": {"auc_upper": 0.1}}))
+    m = build_report(tmp_path)
+    assert m["auc_upper"] == 0.1 and "auc" in m["per_stage"]["0_base"]  # no 0.03 row needed
+    assert "AUC[0,0.1]" in (tmp_path / "report.md").read_text()
 
 
 def test_report_cli_missing_rows(tmp_path, capsys):

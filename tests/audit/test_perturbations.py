@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 
-from crest_train.envs import make_env
-from crest_train.envs.experts import make_expert
 from crest_train.states.fidelity import FIDELITY_KEYS, capture, measure_change, no_change
+from crest_train.states.perturbations import BUILTIN, PERTURBATIONS
 from crest_train.states.perturbations import controller_realized as cr_module
-from crest_train.states.perturbations import known_perturbations, make_perturbation
+from crest_train.tasks import make_env, make_expert
 
-FAMILIES = ("action_noise", "controller_realized", "object_xy", "robot_joint", "start")
+FAMILIES = PERTURBATIONS.known()
 INJECTIONS = ("robot_joint", "object_xy", "start")  # direct qpos writes: sigma 0 is a no-op
 
 
@@ -34,7 +33,7 @@ def stack():
 
 def _apply(env, state, family, sigma, seed):
     env.restore(state)
-    return make_perturbation(family)(env, sigma, np.random.default_rng(seed))
+    return PERTURBATIONS.get(family)(env, sigma, np.random.default_rng(seed))
 
 
 def _object_xy_mask(env):
@@ -46,8 +45,10 @@ def _object_xy_mask(env):
     return mask
 
 
-def test_registry_lists_all_families():
-    assert set(FAMILIES) <= set(known_perturbations())
+def test_registry_holds_the_builtin_families_and_a_miss_lists_them():
+    assert set(BUILTIN) <= set(FAMILIES)
+    with pytest.raises(ValueError, match="unknown perturbation family 'nope'; known: action_"):
+        PERTURBATIONS.get("nope")
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -69,7 +70,7 @@ def test_sigma_zero_is_no_change(lift, family):
     env, state = lift
     env.restore(state)
     q0, v0 = env.qpos(), env.sim.data.qvel.copy()
-    m = make_perturbation(family)(env, 0.0, np.random.default_rng(3))
+    m = PERTURBATIONS.get(family)(env, 0.0, np.random.default_rng(3))
     assert np.array_equal(env.qpos(), q0) and np.array_equal(env.sim.data.qvel, v0)
     for key in ("qpos_l2", "other_qpos_l2", "qvel_l2", "ctrl_l2", "eef_shift"):
         assert m[key] == 0.0
@@ -81,7 +82,7 @@ def test_joint_injection_touches_only_arm_qpos(lift, family):
     env, state = lift
     env.restore(state)
     before = capture(env)
-    m = make_perturbation(family)(env, 0.03, np.random.default_rng(0))
+    m = PERTURBATIONS.get(family)(env, 0.03, np.random.default_rng(0))
     dq = env.qpos() - before.qpos
     arm = np.asarray(env.arm_qpos_indices)
     other = np.setdiff1d(np.arange(dq.size), arm)
@@ -100,7 +101,7 @@ def test_object_xy_touches_only_object_xy(lift, stack, task):
     env, state = {"lift": lift, "stack": stack}[task]
     env.restore(state)
     q0, v0 = env.qpos(), env.sim.data.qvel.copy()
-    m = make_perturbation("object_xy")(env, 0.03, np.random.default_rng(5))
+    m = PERTURBATIONS.get("object_xy")(env, 0.03, np.random.default_rng(5))
     dq = env.qpos() - q0
     mask = _object_xy_mask(env)
     assert mask.sum() == 2 * len(env.object_joints)
@@ -121,7 +122,7 @@ def test_object_xy_rejects_door():
     try:
         env.reset(seed=0)
         with pytest.raises(ValueError, match=r"object_xy.*door"):
-            make_perturbation("object_xy")(env, 0.03, np.random.default_rng(0))
+            PERTURBATIONS.get("object_xy")(env, 0.03, np.random.default_rng(0))
     finally:
         env.close()
 
@@ -145,7 +146,7 @@ def test_controller_realized_reaches_target(lift):
     env.restore(state)
     t0 = env.env.timestep
     q0 = env.qpos()
-    m = make_perturbation("controller_realized")(env, 0.03, np.random.default_rng(0))
+    m = PERTURBATIONS.get("controller_realized")(env, 0.03, np.random.default_rng(0))
     k = cr_module.HANDOFF_STEPS
     assert m["handoff_steps"] == k and env.env.timestep == t0 + k
     arm = np.asarray(env.arm_qpos_indices)
@@ -162,7 +163,7 @@ def test_action_noise_is_one_noisy_expert_step(lift):
     env, state = lift
     env.restore(state)
     t0 = env.env.timestep
-    m = make_perturbation("action_noise")(env, 0.03, np.random.default_rng(4))
+    m = PERTURBATIONS.get("action_noise")(env, 0.03, np.random.default_rng(4))
     assert m["handoff_steps"] == 1 and env.env.timestep == t0 + 1
     q1 = env.qpos()
     # by hand: the expert's action plus sigma z on the arm dims, one step
@@ -183,7 +184,7 @@ def test_measure_change_on_snapshots_and_limits(lift):
     env, state = lift
     env.restore(state)
     assert no_change(env)["qpos_l2"] == 0.0
-    m = make_perturbation("robot_joint")(env, 0.03, np.random.default_rng(0))
+    m = PERTURBATIONS.get("robot_joint")(env, 0.03, np.random.default_rng(0))
     after = env.snapshot()
     # snapshots are measured on a scratch MjData: same numbers as the live captures
     assert measure_change(env, state, after) == pytest.approx(m)

@@ -5,12 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from crest_train.app import official_starts
 from crest_train.audit.policy_states import harvest, rollout_snapshots, verify_reached
-from crest_train.envs import make_env
-from crest_train.envs.experts import make_expert
 from crest_train.policies.scripted import ScriptedPolicy
 from crest_train.policies.zero import ZeroPolicy
+from crest_train.states.verified import official_starts
+from crest_train.tasks import make_env, make_expert
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +33,9 @@ def test_harvest_cuts_successful_rollouts_at_their_phases(envs):
     assert c.k == math.floor(0.5 * t_star) and c.remaining == t_star - c.k
     assert np.array_equal(cands[2].state.flat, starts[1][1].flat)  # tau 0 is the start itself
     verdicts = verify_reached(envs, policy, cands, buffer_steps=20)
-    assert all(v["valid"] and not v["zero_terminal"] and v["verified"] for v in verdicts)
-    assert {v["verifier"] for v in verdicts} == {"scripted"}
+    assert len(verdicts) == len(cands)
+    assert all(v.valid and not v.zero_terminal and v.verified for v in verdicts)
+    assert [v.state_id for v in verdicts] == [c.state_id for c in cands]
 
 
 def test_a_policy_that_never_succeeds_yields_no_states(envs):

@@ -18,6 +18,7 @@ import pytest
 from crest_train.audit.rollout import Job, run_jobs
 from crest_train.audit.rows import RowWriter, read_rows, row_key
 from crest_train.policies.zero import ZeroPolicy
+from tests import runs
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
 
@@ -122,20 +123,7 @@ def test_run_jobs_with_done_keeps_the_uninterrupted_batches():
 
 # ------------------------------------------------------------------- the app, killed and resumed
 
-SMALL = [
-    "+experiment=audit",
-    "demos.n_train=4",
-    "demos.n_audit=2",
-    "policy.bc_steps=100",
-    "audit.phases=[0.5,0.75]",
-    "audit.sigmas=[0.03]",
-    "audit.n_seeds=1",
-    "audit.buffer_steps=15",
-    "audit.official_starts=3",
-    "audit.n_envs=2",
-    "wandb.mode=disabled",
-    "progress=false",
-]
+SMALL = ["+experiment=audit", *runs.SMALL_AUDIT]
 
 
 def _cmd(run_dir, *extra) -> list[str]:

@@ -20,10 +20,12 @@ from crest_train.datasets.export_lerobot import export_lerobot, open_lerobot  # 
 from crest_train.datasets.export_libero import export_libero, libero_file_name  # noqa: E402
 from crest_train.datasets.generate import bc_arrays, generate_demos  # noqa: E402
 from crest_train.datasets.robomimic_hdf5 import read_demos, write_demos  # noqa: E402
-from crest_train.envs import make_env  # noqa: E402
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY  # noqa: E402
-from crest_train.envs.experts import make_expert  # noqa: E402
 from crest_train.states.replay import replay_demo  # noqa: E402
+from crest_train.tasks import (
+    make_env,  # noqa: E402
+    make_expert,  # noqa: E402
+)
 
 REPO = "crest_train/test_lift"
 IMG = "observation.images.agentview"

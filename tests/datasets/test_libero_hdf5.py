@@ -5,7 +5,7 @@ import h5py
 import numpy as np
 import pytest
 
-from crest_train.app import read_checked_demos
+from crest_train.datasets.prepare import read_checked_demos
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
 from crest_train.errors import InputError
 
@@ -18,8 +18,7 @@ TASK = "libero_object/0"
 def recorded(tmp_path_factory):
     from crest_train.datasets.export_libero import export_libero
     from crest_train.datasets.generate import generate_demos
-    from crest_train.envs.experts import make_expert
-    from crest_train.envs.registry import make_env
+    from crest_train.tasks import make_env, make_expert
 
     demos = generate_demos(lambda: make_env(TASK), make_expert(TASK), 2, 0, progress=False)
     env = make_env(TASK)

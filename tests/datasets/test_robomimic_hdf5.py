@@ -14,11 +14,9 @@ from crest_train.datasets.robomimic_hdf5 import (
     read_env_args,
     write_demos,
 )
-from crest_train.envs import make_env
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
-from crest_train.envs.experts import make_expert
-from crest_train.envs.robosuite_env import RobosuiteEnv
 from crest_train.states.replay import replay_demo
+from crest_train.tasks import env_from_env_args, make_env, make_expert
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +60,7 @@ def test_generation_is_deterministic(demo_file):
 
 def test_replay_of_own_file_is_bitwise_and_succeeds(demo_file):
     path, _ = demo_file
-    env = RobosuiteEnv.from_env_args(read_env_args(path))
+    env = env_from_env_args(read_env_args(path))
     report = replay_demo(env, read_demo(path, "demo_1"))
     assert report.success
     assert report.max_deviation == 0.0
@@ -78,7 +76,7 @@ def test_foreign_file_replays_from_states(demo_file, tmp_path):
             del dst[f"data/{name}/init_snapshot"]
     d = read_demo(foreign, "demo_0")
     assert d.init_snapshot is None
-    env = RobosuiteEnv.from_env_args(read_env_args(foreign))
+    env = env_from_env_args(read_env_args(foreign))
     report = replay_demo(env, d)
     assert report.deviation.shape == (d.length,)
     assert report.deviation[0] == 0.0  # the first state is set exactly
@@ -111,7 +109,7 @@ def test_every_task_demo_replays_to_success_from_file(task, tmp_path):
     demos = generate_demos(lambda: make_env(task), make_expert(task), 1, seed=3, progress=False)
     env = make_env(task)
     path = write_demos(tmp_path / f"{task}.hdf5", env.env_args(), demos)
-    fresh = RobosuiteEnv.from_env_args(read_env_args(path))
+    fresh = env_from_env_args(read_env_args(path))
     report = replay_demo(fresh, read_demo(path, "demo_0"))
     assert report.success and report.success_step == demos[0].length
     assert report.max_deviation == 0.0

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks import make_env
 
 
 @pytest.fixture(scope="module")
 def lift_env():
-    env = RobosuiteEnv("lift")
+    env = make_env("lift")
     yield env
     env.close()
 

@@ -8,10 +8,10 @@ import gymnasium
 import numpy as np
 import pytest
 
-import crest_train.envs  # noqa: F401  (registers the gym ids)
+import crest_train.tasks.gym_env  # noqa: F401  (registers the gym ids)
 from crest_train.envs import cameras
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
-from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks import make_env
 
 SIZE = (48, 64)  # (H, W), non-square to catch a swap
 AGENT, WRIST = "observation.images.agentview", "observation.images.wrist"
@@ -105,7 +105,7 @@ def test_freeing_another_envs_context_keeps_images(cam_env):
     """robosuite frees a GL context with whatever context is current; that must not delete the
     other env's framebuffer (it then returned stale images in under a millisecond)."""
     ref = cam_env.reset(5)[AGENT]
-    other = RobosuiteEnv("lift", cameras=("agentview",), camera_size=SIZE)
+    other = make_env("lift", cameras=("agentview",), camera_size=SIZE)
     other.observation()  # other now owns a GL context
     cam_env.observation()  # cam_env's context is current
     other.reset(11)  # hard reset: frees other's context
@@ -138,7 +138,7 @@ def test_no_gl_backend_fails_with_one_clear_line(monkeypatch):
         cameras.offscreen_gl_error.cache_clear()
         try:
             with pytest.raises(RuntimeError, match="MUJOCO_GL=") as info:
-                RobosuiteEnv("lift", cameras=("agentview",))
+                make_env("lift", cameras=("agentview",))
         finally:
             cameras.offscreen_gl_error.cache_clear()
     message = str(info.value)

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from crest_train.datasets.generate import record_expert_demo
-from crest_train.envs.experts import make_expert
 from crest_train.states.candidates import build_candidates
 from crest_train.states.corrective import DemoTrackingExpert
 from crest_train.states.perturbations.robot_joint import robot_joint
+from crest_train.tasks import make_expert
 
 
 @pytest.fixture(scope="module")

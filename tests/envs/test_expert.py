@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from crest_train.envs.experts import make_expert
+from crest_train.tasks import make_expert
 
 
 def run_expert(env, seeds, noise: float = 0.0) -> tuple[float, float]:

@@ -4,10 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from crest_train.envs import make_env
 from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks import TASKS, make_env
 
-TASKS = ("lift", "stack", "pick_place_can", "door")
 STEPS = 150
 SEEDS = (3, 17)
 UPDATE_ATTRS = (  # what Controller.update writes
@@ -77,7 +76,7 @@ def check_against_stock(task: str, seeds, mixed_actions) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", TASKS.known())
 def test_fast_step_is_bitwise_stock(task, mixed_actions):
     """150 steps from two seeds, then from a snapshot of another episode (recompiled model)."""
     check_against_stock(task, SEEDS, mixed_actions)
@@ -108,7 +107,7 @@ def test_update_controller_matches_robosuite_update(lift_env, mixed_actions):
 
 def test_bad_state_steps_like_stock(mixed_actions):
     """A NaN velocity (MuJoCo resets the data) takes the stock order, so the results agree."""
-    fast, stock = RobosuiteEnv("lift"), RobosuiteEnv("lift", fast_step=False)
+    fast, stock = make_env("lift"), make_env("lift", fast_step=False)
     try:
         for env in (fast, stock):
             env.reset(8)
@@ -123,7 +122,7 @@ def test_bad_state_steps_like_stock(mixed_actions):
 
 def test_rk4_model_falls_back_to_stock(mixed_actions):
     """mj_step2 has no RK4: the fast path declines and the env steps stock."""
-    fast, stock = RobosuiteEnv("lift"), RobosuiteEnv("lift", fast_step=False)
+    fast, stock = make_env("lift"), make_env("lift", fast_step=False)
     try:
         for env in (fast, stock):
             env.reset(4)

@@ -1,7 +1,7 @@
 import gymnasium
 import numpy as np
 
-import crest_train.envs  # noqa: F401  (registers the ids)
+import crest_train.tasks.gym_env  # noqa: F401  (registers the ids)
 
 
 def test_gym_make_and_step():

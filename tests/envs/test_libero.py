@@ -1,4 +1,5 @@
-"""LIBERO backend (``envs.libero_env``) and OFT's official-start loop (``envs.libero_eval``).
+"""LIBERO backend (``envs.libero_env``), OFT's official-start loop (``envs.libero_eval``) and
+the LIBERO task family (``tasks.libero``).
 
 Tests that build a LIBERO env skip when ``libero`` is not importable; the registry, the eval
 conventions (on a recording fake env) and the non-interactive import run without it.
@@ -18,11 +19,12 @@ from crest_train.envs.libero_eval import (
     SETTLE_ACTION,
     TASK_MAX_STEPS,
     Trial,
-    evaluate,
+    is_libero_task,
     max_steps_for,
+    parse_task,
     run_trial,
 )
-from crest_train.envs.registry import TASKS, make_env, resolve_task
+from crest_train.tasks import TASKS, make_env
 
 TASK = "libero_goal/0"  # open the middle drawer: fixtures placed via body_pos, articulations
 SKIP_REASON = "LIBERO is not installed (uv sync --extra libero)"
@@ -101,12 +103,11 @@ def test_trial_stops_at_first_success_and_counts_policy_steps_only():
     assert trial == Trial(0, True, 7)
 
 
-def test_evaluate_runs_trial_k_from_init_state_k():
+def test_trial_k_runs_from_init_state_k():
     env = _FakeEnv(succeed_at=3)
-    result = evaluate(env, _Policy(), max_steps=5)
+    trials = [run_trial(env, _Policy(), k, max_steps=5) for k in range(env.n_init_states)]
     assert [c[1] for c in env.calls if c[0] == "init"] == [0, 1, 2, 3]
-    assert [t.init_state for t in result.trials] == [0, 1, 2, 3]
-    assert result.success_rate == 1.0 and result.max_steps == 5
+    assert trials == [Trial(k, True, 3) for k in range(4)]
 
 
 def test_batched_policy_gets_batch_of_one():
@@ -127,29 +128,29 @@ def test_registry_resolves_libero_names_without_importing_libero():
     code = textwrap.dedent(
         """
         import sys
-        from crest_train.envs.registry import TASKS, known_tasks, resolve_task
-        assert resolve_task("libero_object/0") is not None
-        assert resolve_task("libero_10/9") is not None
-        assert resolve_task("lift") is None and resolve_task("libero_object") is None
-        assert not any(k.startswith("libero_") for k in known_tasks())
+        from crest_train.tasks import TASKS
+        assert TASKS.find("libero_object/0") is not None
+        assert TASKS.find("libero_10/9") is not None
+        assert TASKS.find("libero_object") is None
+        assert not any(k.startswith("libero_") for k in TASKS.known())
         assert "libero" not in sys.modules and "crest_train.envs.libero_env" not in sys.modules
         """
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
-    assert "lift" in TASKS and resolve_task("libero_goal/3").__name__ == "make_libero_goal/3"
+    task = TASKS.get("libero_goal/3")
+    assert task.name == "libero_goal/3" and task.spec is None and task.expert_factory is None
+    assert "lift" in TASKS and TASKS.find("libero_goal/3") is task  # resolved once
     with pytest.raises(ValueError, match=r"libero_<suite>/<i>"):
         make_env("no_such_task")
 
 
-def test_registry_pattern_matches_backend_pattern():
-    from crest_train.envs import libero_env, registry
-
+def test_registry_resolves_exactly_the_backend_names():
     names = ("libero_object/0", "libero_10/9", "libero_goal_swap/2", "libero_object", "lift/0")
     for name in names:
-        assert (registry.resolve_task(name) is not None) == libero_env.is_libero_task(name)
-    assert libero_env.parse_task("libero_90/12") == ("libero_90", 12)
+        assert (TASKS.find(name) is not None) == is_libero_task(name)
+    assert parse_task("libero_90/12") == ("libero_90", 12)
     with pytest.raises(ValueError):
-        libero_env.parse_task("libero_90")
+        parse_task("libero_90")
 
 
 def test_official_libero_first_import_prompt_is_avoided(tmp_path):
@@ -352,8 +353,7 @@ def test_eval_trial_k_starts_at_reset_k(env):
         seen.append(obs)
         return np.zeros(7)
 
-    result = evaluate(env, policy, init_states=[6], max_steps=3)
-    assert result.trials == (Trial(6, False, 3),)
+    assert run_trial(env, policy, 6, max_steps=3) == Trial(6, False, 3)
     from crest_train.envs.libero_env import official_seed
 
     start = env.reset(official_seed(6))
@@ -363,13 +363,16 @@ def test_eval_trial_k_starts_at_reset_k(env):
 
 def test_env_args_round_trip_and_restore_in_other_env(env):
     from crest_train.envs.libero_env import LiberoEnv
+    from crest_train.tasks import env_from_env_args, task_for_env_args
 
     args = env.env_args()
     assert args["libero"]["task"] == TASK and args["env_kwargs"]["bddl_file_name"] == env.bddl_file
     assert args["libero"]["language"] == env.language
     with pytest.raises(ValueError, match="no LIBERO task"):
         LiberoEnv.from_env_args({"env_name": "x", "env_kwargs": {}})
-    other = LiberoEnv.from_env_args(args)
+    own = {k: v for k, v in args.items() if k != "libero"}  # as LIBERO's files: the BDDL only
+    assert task_for_env_args(own) == TASK
+    other = env_from_env_args(args)
     try:
         assert other.env_args() == args
         actions = _random_actions(2, 40)

@@ -15,10 +15,11 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 import crest_train
-from crest_train.config import register_configs, to_config
 from crest_train.datasets import cache
-from crest_train.envs.tasks import SUITES, task_for_env_args
+from crest_train.plugins import register_configs, task_names
+from crest_train.plugins import validated as to_config
 from crest_train.states.ids import row_task, state_task
+from crest_train.tasks import SUITES, task_for_env_args
 
 CONF = Path(crest_train.__file__).parent / "conf"
 register_configs()
@@ -33,14 +34,14 @@ def _compose(overrides):
 
 # ---------------------------------------------------------------------------- no LIBERO needed
 def test_suites_and_single_tasks_compose():
-    assert to_config(_compose(["task=libero_object"])).task.tasks == SUITES["libero_object"]
-    assert to_config(_compose(["task=libero_10"])).task.tasks == (
+    assert task_names(to_config(_compose(["task=libero_object"]))) == SUITES["libero_object"]
+    assert task_names(to_config(_compose(["task=libero_10"]))) == (
         "libero_10/0",
         "libero_10/1",
         "libero_10/7",
     )
     for override in ("task=libero_object/3", "task.name=libero_object/3"):
-        assert to_config(_compose([override])).task.tasks == ("libero_object/3",)
+        assert task_names(to_config(_compose([override]))) == ("libero_object/3",)
     assert to_config(_compose(["task=libero_10/7"])).task.name == "libero_10/7"
     with pytest.raises(ValueError, match=r"unknown task 'libero_object/x'.*libero_<suite>/<i>"):
         to_config(_compose(["task.name=libero_object/x"]))

@@ -1,4 +1,4 @@
-"""The LIBERO basket expert (``envs.experts.libero_basket_expert``) and its registration.
+"""The LIBERO basket expert (``tasks.libero.basket``) and its registration.
 
 Geometry helpers and the registry run without LIBERO; the per-task episodes (one official
 start each, success within OFT's step limit) skip when ``libero`` is not importable.
@@ -7,9 +7,9 @@ start each, success within OFT's step limit) skip when ``libero`` is not importa
 import numpy as np
 import pytest
 
-from crest_train.envs.experts import LIBERO_EXPERTS, has_expert, make_expert
-from crest_train.envs.experts.libero_basket_expert import (
-    BASKET_TASKS,
+from crest_train.tasks import SUITES, has_expert, make_env, make_expert
+from crest_train.tasks.libero import BASKET_TASKS
+from crest_train.tasks.libero.basket import (
     HAND_HALF,
     LiberoBasketExpert,
     ObjectBox,
@@ -23,7 +23,8 @@ SKIP_REASON = "LIBERO is not installed (uv sync --extra libero)"
 
 # ---------------------------------------------------------------------------- no LIBERO needed
 def test_registered_for_the_basket_tasks_only():
-    assert set(LIBERO_EXPERTS) == set(BASKET_TASKS) and len(BASKET_TASKS) == 13
+    in_suites = {t for name, suite in SUITES.items() if name.startswith("libero") for t in suite}
+    assert in_suites == set(BASKET_TASKS) and len(BASKET_TASKS) == 13
     assert isinstance(make_expert("libero_object/3"), LiberoBasketExpert)
     assert has_expert("libero_10/7") and has_expert("lift")
     assert not has_expert("libero_10/2")  # turn on the stove: no expert
@@ -93,7 +94,6 @@ def test_grasp_turns_and_shifts_the_hand_clear_of_a_tall_neighbour():
 @pytest.mark.parametrize("task", BASKET_TASKS)
 def test_expert_succeeds_from_an_official_start(task):
     pytest.importorskip("libero", reason=SKIP_REASON)
-    from crest_train.envs.registry import make_env
     from scripts.measure_libero import run_episode
 
     env = make_env(task)
@@ -112,7 +112,6 @@ def test_expert_succeeds_from_an_official_start(task):
 def test_expert_rate_over_the_50_official_starts(task):
     """The rate recorded in experiments/experts.md (``measure_libero --starts 50``)."""
     pytest.importorskip("libero", reason=SKIP_REASON)
-    from crest_train.envs.registry import make_env
     from scripts.measure_libero import run_episode
 
     env = make_env(task)
@@ -128,7 +127,6 @@ def test_expert_rate_over_the_50_official_starts(task):
 def test_expert_grasps_again_after_a_drop():
     """Closed loop: the object, dropped on the table mid-carry, is picked up again."""
     pytest.importorskip("libero", reason=SKIP_REASON)
-    from crest_train.envs.registry import make_env
 
     env = make_env("libero_object/0")
     try:

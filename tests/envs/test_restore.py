@@ -7,6 +7,7 @@ import pytest
 
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
 from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks import TASKS, make_env
 
 PREFIX, SUFFIX = 40, 150
 
@@ -45,7 +46,7 @@ def test_restore_same_env_is_bitwise(lift_env, recorded):
 
 def test_restore_fresh_env_other_seed_is_bitwise(recorded):
     snap, suffix, reference = recorded
-    fresh = RobosuiteEnv("lift")
+    fresh = make_env("lift")
     fresh.reset(12345)
     assert fresh.model_xml() != snap.model_xml  # the cube size differs: restore must recompile
     fresh.restore(snap)
@@ -73,7 +74,7 @@ def test_restore_right_after_reset_is_bitwise(lift_env, mixed_actions):
     lift_env.reset(5)
     snap = lift_env.snapshot()
     reference = rollout(lift_env, actions)
-    other = RobosuiteEnv("lift")
+    other = make_env("lift")
     other.reset(6)
     other.restore(snap)
     assert_same(reference, rollout(other, actions))
@@ -81,7 +82,7 @@ def test_restore_right_after_reset_is_bitwise(lift_env, mixed_actions):
 
 
 def test_reset_seed_deterministic_across_envs(lift_env, mixed_actions):
-    a, b = lift_env, RobosuiteEnv("lift")
+    a, b = lift_env, make_env("lift")
     actions = mixed_actions(1, 20)
     a.reset(7)
     ref_snap = a.snapshot()
@@ -105,8 +106,8 @@ def test_reset_seed_deterministic_across_envs(lift_env, mixed_actions):
 def test_reset_seed_deterministic_across_processes(lift_env):
     code = (
         "import json, hashlib\n"
-        "from crest_train.envs.robosuite_env import RobosuiteEnv\n"
-        "s = RobosuiteEnv('lift'); s.reset(3); s = s.snapshot()\n"
+        "from crest_train.tasks import make_env\n"
+        "s = make_env('lift'); s.reset(3); s = s.snapshot()\n"
         "print(json.dumps([hashlib.sha256(s.mujoco.tobytes()).hexdigest(),"
         " hashlib.sha256(s.model_xml.encode()).hexdigest()]))\n"
     )
@@ -138,11 +139,11 @@ def test_step_obs_equals_observation(lift_env, mixed_actions):
     assert np.allclose(obs[ENV_STATE_KEY][7:], lift_env.eef_pos() - cube, atol=1e-6)
 
 
-@pytest.mark.parametrize("task", ["lift", "stack", "pick_place_can", "door"])
+@pytest.mark.parametrize("task", TASKS.known())
 def test_restore_every_task_is_bitwise(task, mixed_actions):
     """Per task: 150-step continuation after a 40-step prefix, in the same env and in a fresh
     env reset to another seed (Door's placement lives in ``model.body_pos``, not the XML)."""
-    env = RobosuiteEnv(task)
+    env = make_env(task)
     actions = mixed_actions(5, PREFIX + SUFFIX)
     env.reset(21)
     for a in actions[:PREFIX]:
@@ -152,7 +153,7 @@ def test_restore_every_task_is_bitwise(task, mixed_actions):
     env.restore(snap)
     assert_same(reference, rollout(env, actions[PREFIX:]))
     env.close()
-    fresh = RobosuiteEnv(task)
+    fresh = make_env(task)
     fresh.reset(4321)
     if task == "door":
         assert not np.array_equal(fresh.sim.model.body_pos, snap.extras["model.body_pos"])

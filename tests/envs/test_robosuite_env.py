@@ -1,17 +1,8 @@
 import numpy as np
 import pytest
 
-from crest_train.envs import TASKS, make_env
 from crest_train.envs.base import SimEnv
-from crest_train.envs.robosuite_env import RobosuiteEnv
-
-
-def test_registry_errors_and_listing():
-    assert "lift" in TASKS
-    with pytest.raises(
-        ValueError, match=r"unknown task 'foo'; known: door, lift, pick_place_can, stack"
-    ):
-        make_env("foo")
+from crest_train.tasks import make_env
 
 
 def test_protocol_and_indices(lift_env):
@@ -29,13 +20,11 @@ def test_env_args_roundtrip_and_errors(lift_env):
     assert args["env_name"] == "Lift" and args["type"] == 1
     assert args["env_kwargs"]["controller_configs"]["type"] == "OSC_POSE"
     assert args["env_kwargs"]["robots"] == ["Panda"]
-    rebuilt = RobosuiteEnv.from_env_args(args)
+    rebuilt = type(lift_env).from_env_args(args, lift_env.spec)
     assert rebuilt.task == "lift" and rebuilt.env_args() == args
     rebuilt.close()
-    with pytest.raises(ValueError, match="NutAssembly"):
-        RobosuiteEnv.from_env_args({"env_name": "NutAssembly", "type": 1, "env_kwargs": {}})
     with pytest.raises(ValueError, match="not robosuite"):
-        RobosuiteEnv.from_env_args({"env_name": "Lift", "type": 2, "env_kwargs": {}})
+        type(lift_env).from_env_args({"env_name": "Lift", "type": 2}, lift_env.spec)
 
 
 def test_set_qpos_and_eef(lift_env):
@@ -55,7 +44,7 @@ def test_reset_to_flat_injects_state(lift_env, mixed_actions):
         lift_env.step(a)
     flat, xml = lift_env.flat_state(), lift_env.model_xml()
     obs = lift_env.observation()
-    other = RobosuiteEnv("lift")
+    other = make_env("lift")
     other.reset(9)
     injected = other.reset_to_flat(flat, xml)
     assert np.array_equal(other.flat_state(), flat)

@@ -1,45 +1,114 @@
+"""The task plugins (``crest_train.tasks``): registry, suites, specs and experts per task."""
+
+import pkgutil
+import subprocess
+import sys
+import textwrap
+
 import gymnasium
 import numpy as np
 import pytest
 
-import crest_train.envs  # noqa: F401  (registers the gymnasium ids)
-from crest_train.envs import make_env
-from crest_train.envs.experts import EXPERTS, has_expert, make_expert
-from crest_train.envs.gym_env import GYM_IDS
-from crest_train.envs.registry import TASKS, resolve_task
-from crest_train.envs.tasks import SUITES, TASK_SPECS, known_suites
+import crest_train.tasks
+from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks import (
+    SUITES,
+    SUPPORT_MODULES,
+    TASKS,
+    env_from_env_args,
+    expert_tasks,
+    has_expert,
+    known_suites,
+    make_env,
+    make_expert,
+    task_for_env_name,
+)
+from crest_train.tasks.gym_env import GYM_IDS
 from scripts.measure_experts import main, run_episode
 
-NEW_TASKS = ["stack", "pick_place_can", "door"]
-OBS_DIMS = {"stack": 23, "pick_place_can": 14, "door": 14}
+BUILTIN = TASKS.known()
 
 
-@pytest.fixture(scope="module", params=NEW_TASKS)
+@pytest.fixture(scope="module", params=BUILTIN)
 def task_env(request):
     env = make_env(request.param)
     yield env
     env.close()
 
 
+def test_every_task_module_is_registered():
+    modules = [m.name for m in pkgutil.iter_modules(crest_train.tasks.__path__)]
+    assert sorted(m for m in modules if m not in SUPPORT_MODULES) == BUILTIN
+    assert {"lift", "stack", "pick_place_can", "door"} <= set(BUILTIN)
+    for name, task in TASKS.items():
+        assert task.name == task.spec.name == name and has_expert(name)
+        assert task.instruction and task.obs_dims[0] == 9
+
+
+def test_importing_tasks_imports_no_simulator():
+    code = textwrap.dedent(
+        """
+        import sys
+        from crest_train.tasks import TASKS, has_expert
+        assert TASKS.find("libero_object/0") is not None and has_expert("lift")
+        sims = ("robosuite", "mujoco", "libero", "gymnasium")
+        loaded = [m for m in sys.modules if m.split(".")[0] in sims]
+        assert not loaded, loaded
+        assert "crest_train.envs.robosuite_env" not in sys.modules
+        assert "crest_train.envs.libero_env" not in sys.modules
+        """
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
 def test_suites_cover_registered_tasks():
     assert known_suites() == ["libero_10", "libero_object", "suite_default"]
     assert SUITES["suite_default"] == ("lift", "stack", "pick_place_can", "door")
-    assert set(SUITES["suite_default"]) <= set(TASK_SPECS) & set(EXPERTS)
     assert SUITES["libero_object"] == tuple(f"libero_object/{i}" for i in range(10))
     assert SUITES["libero_10"] == ("libero_10/0", "libero_10/1", "libero_10/7")
     for suite in SUITES.values():
-        assert all(has_expert(t) and (t in TASKS or resolve_task(t)) for t in suite)
-    assert TASK_SPECS["door"].object_joints == ()
+        assert all(has_expert(t) and t in TASKS for t in suite)
+    assert expert_tasks()[: len(BUILTIN)] == BUILTIN
+    assert TASKS.get("door").spec.object_joints == ()
 
 
-def test_gym_ids_registered():
-    assert GYM_IDS == {
-        "lift": "crest_train/Lift-v0",
-        "stack": "crest_train/Stack-v0",
-        "pick_place_can": "crest_train/PickPlaceCan-v0",
-        "door": "crest_train/Door-v0",
-    }
-    env = gymnasium.make("crest_train/Door-v0", horizon=2)
+def test_unknown_names_list_the_known_ones():
+    with pytest.raises(ValueError, match=r"unknown task 'foo'; known: door, lift, .*libero_<s"):
+        make_env("foo")
+    with pytest.raises(ValueError, match="no expert for task 'foo'; known: door, lift"):
+        make_expert("foo")
+    with pytest.raises(ValueError, match="unsupported robosuite env_name 'NutAssembly'"):
+        task_for_env_name("NutAssembly")
+    assert task_for_env_name("PickPlaceCan").name == "pick_place_can"
+    with pytest.raises(TypeError, match="takes a TaskSpec"):
+        RobosuiteEnv("lift")
+
+
+def test_env_args_round_trip_and_errors(lift_env):
+    args = lift_env.env_args()
+    rebuilt = env_from_env_args(args)
+    assert rebuilt.task == "lift" and rebuilt.env_args() == args
+    rebuilt.close()
+    with pytest.raises(ValueError, match="NutAssembly"):
+        env_from_env_args({"env_name": "NutAssembly", "type": 1, "env_kwargs": {}})
+    with pytest.raises(ValueError, match="not robosuite"):
+        env_from_env_args({"env_name": "Lift", "type": 2, "env_kwargs": {}})
+
+
+def test_expert_params_are_copied_not_changed():
+    task = TASKS.get("stack")
+    params = type(make_expert("stack").params)()
+    expert = make_expert("stack", params=params, rng=np.random.default_rng(0))
+    assert expert.params is not params and expert.params.pos_gain != params.pos_gain
+    assert params == type(params)()  # the caller's params are untouched
+    assert task.expert_factory is type(expert)
+
+
+@pytest.mark.parametrize("task", BUILTIN)
+def test_gym_id_registered(task):
+    gym_id = TASKS.get(task).gym_id
+    assert GYM_IDS[task] == gym_id and gym_id.startswith("crest_train/") and gym_id.endswith("-v0")
+    env = gymnasium.make(gym_id, horizon=2)
     obs, _ = env.reset(seed=1)
     assert obs in env.observation_space
     assert env.step(env.action_space.sample())[0] in env.observation_space
@@ -48,8 +117,9 @@ def test_gym_ids_registered():
 
 def test_spec_and_observation(task_env):
     obs = task_env.reset(0)
-    assert obs["observation.state"].shape == (9,)
-    assert obs["observation.environment_state"].shape == (OBS_DIMS[task_env.task],)
+    dims = TASKS.get(task_env.task).obs_dims
+    assert obs["observation.state"].shape == (dims[0],)
+    assert obs["observation.environment_state"].shape == (dims[1],)
     assert len(task_env.arm_qpos_indices) == 7
     for name in task_env.object_joints:  # free joints: 7 qpos entries each
         assert (

@@ -3,10 +3,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from crest_train.envs.experts import make_expert
-from crest_train.envs.experts.common import OFFSET_TOL, heading
-from crest_train.envs.experts.pick_place_can_expert import PickPlaceCanExpertParams
-from crest_train.envs.experts.variation import (
+from crest_train.tasks import TASKS, make_env, make_expert
+from crest_train.tasks.control import heading
+from crest_train.tasks.grasping import OFFSET_TOL, GraspingExpert
+from crest_train.tasks.pick_place_can import PickPlaceCanExpertParams
+from crest_train.tasks.variation import (
     DEFAULT_VARIATION,
     DemoVariation,
     VariationDraw,
@@ -16,7 +17,6 @@ from crest_train.envs.experts.variation import (
     make_varied_expert,
     variation_rngs,
 )
-from crest_train.envs.registry import make_env
 
 
 def rollout(env, expert, seed: int, steps: int | None = None, stop_on_success: bool = True):
@@ -191,8 +191,11 @@ def test_lift_approach_offset_hovers_beside_the_cube_first(lift_env):
             if expert.phase in ("descend", "close"):
                 break
         assert reached
-    while not lift_env.success():
+    for _ in range(lift_env.horizon):
+        if lift_env.success():
+            break
         lift_env.step(expert.action(lift_env))
+    assert lift_env.success()
 
 
 def test_reset_without_via_takes_over(lift_env):
@@ -204,7 +207,7 @@ def test_reset_without_via_takes_over(lift_env):
     assert expert.phase == "approach" and action.shape == (7,)
 
 
-@pytest.mark.parametrize("task", ["stack", "pick_place_can", "door"])
+@pytest.mark.parametrize("task", [t for t in TASKS.known() if t != "lift"])
 def test_varied_expert_succeeds_on_other_tasks(task):
     env = make_env(task)
     try:
@@ -221,13 +224,17 @@ def test_varied_expert_succeeds_on_other_tasks(task):
 
 def test_door_default_keeps_the_heading():
     assert default_variation("door").via_yaw == (0.0, 0.0)
+    assert default_variation("door") is TASKS.get("door").variation
     assert default_variation("lift") is DEFAULT_VARIATION
+    assert default_variation("libero_object/0") is DEFAULT_VARIATION
     assert make_varied_expert("door", 3).draw.via_yaw == 0.0
     assert make_varied_expert("lift", 3).variation is DEFAULT_VARIATION
 
 
-def test_stack_and_pick_place_can_forward_the_offset_to_the_planner():
-    for task in ("stack", "pick_place_can"):
+def test_grasping_experts_forward_the_offset_to_the_planner():
+    grasping = [t for t in TASKS.known() if isinstance(make_expert(t), GraspingExpert)]
+    assert {"lift", "stack", "pick_place_can"} <= set(grasping)
+    for task in grasping:
         expert = make_varied_expert(
             task, 0, replace(DEFAULT_VARIATION, approach_offset=(0.03, 0.03))
         )

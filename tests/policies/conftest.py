@@ -35,19 +35,19 @@ def bc_data() -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="session")
 def trained_mlp(bc_data):
-    from crest_train.policies import make_policy
+    from crest_train.policies import POLICIES
     from crest_train.policies.bc import train_bc
 
-    policy = make_policy("crest_mlp", data=bc_data)
+    policy = POLICIES.make("crest_mlp", data=bc_data)
     losses = train_bc(policy, bc_data, steps=300, progress=False)
     return policy, losses
 
 
 @pytest.fixture(scope="session")
 def small_act(bc_data):
-    from crest_train.policies import make_policy
+    from crest_train.policies import POLICIES
     from crest_train.policies.bc import train_bc
 
-    policy = make_policy("act", data=bc_data)
+    policy = POLICIES.make("act", data=bc_data)
     train_bc(policy, bc_data, steps=3, batch_size=32, progress=False)
     return policy

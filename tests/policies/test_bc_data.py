@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from crest_train.policies.bc import compute_stats, episode_bounds, make_windowed_data, window_index
+from crest_train.policies.bc import episode_bounds, make_windowed_data, window_index
+from crest_train.policies.stats import compute_stats
 
 
 def test_window_index_clamps_to_episode_and_flags_pads():

@@ -5,10 +5,10 @@ import pytest
 from crest_train.audit.auditor import official_start_jobs
 from crest_train.audit.rollout import run_jobs
 from crest_train.datasets.generate import bc_arrays, generate_demos
-from crest_train.envs import ENV_STATE_KEY, STATE_KEY, make_env
-from crest_train.envs.experts import make_expert
-from crest_train.policies import make_policy
+from crest_train.envs import ENV_STATE_KEY, STATE_KEY
+from crest_train.policies import POLICIES
 from crest_train.policies.bc import train_bc
+from crest_train.tasks import make_env, make_expert
 
 
 @pytest.mark.slow
@@ -17,7 +17,7 @@ def test_crest_mlp_official_start_success_on_50_heldout_seeds():
         lambda: make_env("lift"), make_expert("lift"), 40, seed=0, progress=False
     )
     data = bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY))
-    policy = make_policy("crest_mlp", data=data, seed=0)
+    policy = POLICIES.make("crest_mlp", data=data, seed=0)
     train_bc(policy, data, steps=3000, batch_size=256, seed=0, progress=False)
     envs = [make_env("lift") for _ in range(8)]
     starts = []

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from crest_train.policies import Policy, make_policy
-from crest_train.policies.bc import compute_stats, train_bc
+from crest_train.policies import POLICIES, Policy
+from crest_train.policies.bc import train_bc
+from crest_train.policies.stats import compute_stats
 
 KEYS = ("observation.state", "observation.environment_state")
 
@@ -81,7 +82,7 @@ def test_plain_lerobot_load(trained_mlp, bc_data, tmp_path):
 
 def test_training_is_deterministic(bc_data):
     def run(seed):
-        policy = make_policy("crest_mlp", data=bc_data, hidden_dims=(32, 32), dropout=0.1)
+        policy = POLICIES.make("crest_mlp", data=bc_data, hidden_dims=(32, 32), dropout=0.1)
         train_bc(policy, bc_data, steps=20, batch_size=64, seed=seed, progress=False)
         return policy.model.state_dict(), policy.policy_id
 
@@ -91,7 +92,7 @@ def test_training_is_deterministic(bc_data):
 
 
 def test_finetune_keeps_stats_unless_asked(bc_data):
-    policy = make_policy("crest_mlp", data=bc_data, hidden_dims=(16,))
+    policy = POLICIES.make("crest_mlp", data=bc_data, hidden_dims=(16,))
     shifted = {**bc_data, "observation.state": bc_data["observation.state"] + 5.0}
     zeros = {
         "observation.state": torch.zeros(1, 9),
@@ -111,7 +112,7 @@ def test_finetune_keeps_stats_unless_asked(bc_data):
 
 
 def test_crest_mlp_chunked_with_history(bc_data):
-    policy = make_policy(
+    policy = POLICIES.make(
         "crest_mlp", data=bc_data, hidden_dims=(32,), chunk_size=4, n_action_steps=2, n_obs_steps=2
     )
     losses = train_bc(policy, bc_data, steps=30, batch_size=32, progress=False)
@@ -160,9 +161,9 @@ def test_diffusion_offline_or_clear_error(bc_data):
         import diffusers  # noqa: F401
     except ImportError:
         with pytest.raises(ImportError, match="diffusers"):
-            make_policy("diffusion", data=bc_data)
+            POLICIES.make("diffusion", data=bc_data)
         return
-    policy = make_policy("diffusion", data=bc_data)
+    policy = POLICIES.make("diffusion", data=bc_data)
     train_bc(policy, bc_data, steps=2, batch_size=8, progress=False)
     policy.reset(2)
     assert policy.act(obs_rows(bc_data, [0, 1])).shape == (2, 7)

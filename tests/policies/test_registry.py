@@ -4,20 +4,30 @@ import sys
 import numpy as np
 import pytest
 
-from crest_train.policies import Policy, ZeroPolicy, make_policy
+from crest_train.policies import POLICIES, TRAINABLE, Policy, ZeroPolicy
+from crest_train.policies.serve import NOT_SERVABLE
 
 
 def test_unknown_policy_lists_known_names():
     with pytest.raises(ValueError) as err:
-        make_policy("foo")
-    assert (
-        str(err.value) == "unknown policy 'foo'; known: act, crest_mlp, diffusion, expert, "
-        "openvla_oft_remote, remote, zero"
-    )
+        POLICIES.make("foo")
+    assert str(err.value) == f"unknown policy 'foo'; known: {', '.join(POLICIES.known())}"
+    assert {"expert", "zero"} | TRAINABLE | set(NOT_SERVABLE) <= set(POLICIES.known())
+
+
+@pytest.mark.parametrize("name", POLICIES.known())
+def test_every_policy_is_documented(name):
+    assert POLICIES.get(name).__doc__
+
+
+@pytest.mark.parametrize("name", sorted(TRAINABLE))
+def test_lerobot_policies_need_data(name):
+    with pytest.raises(TypeError, match="data"):
+        POLICIES.make(name)
 
 
 def test_zero_policy_returns_zeros():
-    policy = make_policy("zero")
+    policy = POLICIES.make("zero")
     assert isinstance(policy, ZeroPolicy) and isinstance(policy, Policy)
     policy.reset(3)
     out = policy.act({"observation.state": np.ones((3, 9), np.float32)})

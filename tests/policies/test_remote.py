@@ -14,7 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from scipy.spatial.transform import Rotation
 
-from crest_train.policies import make_policy
+from crest_train.policies import POLICIES
 from crest_train.policies.remote import (
     OpenVLAOFTRemotePolicy,
     RemotePolicy,
@@ -122,7 +122,7 @@ def test_libero_state_layout():
 def test_libero_open_loop_chunk_one_request_per_chunk(chunk):
     app = oft_stub(chunk)
     with start_app(app) as server:
-        policy = make_policy("openvla_oft_remote", url=server.url, instruction="lift the cube")
+        policy = POLICIES.make("openvla_oft_remote", url=server.url, instruction="lift the cube")
         assert isinstance(policy, OpenVLAOFTRemotePolicy)
         assert policy.policy_id == f"openvla_oft_remote@{server.url}"
         rng = np.random.default_rng(1)

@@ -13,7 +13,7 @@ import json_numpy
 import numpy as np
 import pytest
 
-from crest_train.policies import ZeroPolicy, make_policy
+from crest_train.policies import POLICIES, ZeroPolicy
 from crest_train.policies.remote import RemotePolicy, RemotePolicyError
 from crest_train.policies.serve import (
     ServeError,
@@ -30,7 +30,7 @@ B, STEPS, CHUNK = 3, 11, 4
 def chunked_mlp(bc_data):
     from crest_train.policies.bc import train_bc
 
-    policy = make_policy(
+    policy = POLICIES.make(
         "crest_mlp", data=bc_data, chunk_size=CHUNK, n_action_steps=CHUNK, hidden_dims=(64, 64)
     )
     train_bc(policy, bc_data, steps=5, batch_size=64, progress=False)
@@ -63,7 +63,7 @@ def test_round_trip_equals_in_process_inference(chunked_mlp, bc_data, tmp_path):
     chunked_mlp.save(tmp_path / "ckpt")
     obs_seq = rollout_obs(bc_data)
     with start_server(str(tmp_path / "ckpt")) as server:  # a checkpoint dir, loaded
-        client = make_policy("remote", url=server.url)
+        client = POLICIES.make("remote", url=server.url)
         remote = drive(client, obs_seq)
         assert server.service.chunk == CHUNK and server.service.n_sessions == B
         assert client.health()["policy_id"] == chunked_mlp.policy_id
@@ -260,14 +260,13 @@ def test_cli_help_refusal_and_serving():
 
 
 def test_expert_policy_from_registry():
-    from crest_train.envs import make_env
-    from crest_train.envs.experts import make_expert
+    from crest_train.tasks import make_env, make_expert
 
     envs = [make_env("lift"), make_env("lift")]
     try:
         for e, s in zip(envs, (0, 1), strict=True):
             e.reset(seed=s)
-        policy = make_policy("expert", envs=envs)
+        policy = POLICIES.make("expert", envs=envs)
         assert policy.policy_id == "expert-lift"
         policy.reset(2)
         obs = {"observation.state": np.stack([e.observation()["observation.state"] for e in envs])}
@@ -277,7 +276,7 @@ def test_expert_policy_from_registry():
         assert actions.shape == (2, 7)
         np.testing.assert_array_equal(actions[1], ref.action(envs[1]).astype(np.float32))
         with pytest.raises(ValueError, match="no expert for task 'foo'"):
-            make_policy("expert", envs=envs, task="foo")
+            POLICIES.make("expert", envs=envs, task="foo")
     finally:
         for e in envs:
             e.close()

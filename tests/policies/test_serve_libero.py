@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from crest_train.policies import ZeroPolicy, make_policy
+from crest_train.policies import POLICIES, ZeroPolicy
 from crest_train.policies.remote import (
     OpenVLAOFTRemotePolicy,
     RemotePolicyError,
@@ -38,7 +38,7 @@ quaternion through axis-angle and back); the gripper mapping itself is bit-exact
 def chunked_mlp(bc_data):
     from crest_train.policies.bc import train_bc
 
-    policy = make_policy(
+    policy = POLICIES.make(
         "crest_mlp", data=bc_data, chunk_size=CHUNK, n_action_steps=CHUNK, hidden_dims=(64, 64)
     )
     train_bc(policy, bc_data, steps=5, batch_size=64, progress=False)

@@ -2,7 +2,7 @@
 # rolls out from perturbed verified train states; the expert labels every visited state; all
 # rounds aggregate. One round per stage: `stages=3 algo=dagger` = three rounds, each audited.
 defaults:
-  - algo_schema
+  - dagger_schema
 name: dagger
 n_episodes: 200
 reset_family: robot_joint

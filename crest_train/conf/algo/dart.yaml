@@ -1,6 +1,6 @@
 # DART from CREST resets: noisy expert from perturbed verified train states, clean labels.
 defaults:
-  - algo_schema
+  - dart_schema
 name: dart
 n_episodes: 200
 reset_family: robot_joint

@@ -1,7 +1,7 @@
 # Filtered BC: the policy rolls out from perturbed verified train states (with exploration
 # noise); episodes where the task predicate fires are added with the policy's own actions.
 defaults:
-  - algo_schema
+  - filtered_bc_schema
 name: filtered_bc
 n_episodes: 200
 reset_family: robot_joint

@@ -1,7 +1,7 @@
 # Residual RL from CREST resets: PPO (torchrl) on a small residual over the frozen policy,
 # sparse task-predicate reward, curriculum over the reset sigma (next level when success is high).
 defaults:
-  - algo_schema
+  - residual_rl_schema
 name: residual_rl
 reset_family: robot_joint
 reset_sigmas: [0.0, 0.01, 0.03, 0.1]  # rad, curriculum levels (smallest first)

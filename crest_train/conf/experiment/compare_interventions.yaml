@@ -3,15 +3,23 @@
 # audited on the same matched states of the default suite; report.md ranks them by AUC gain
 # among the stages that hold the clean rate. Budgets are shared: every expert-labelling arm
 # spends algo.label_budget labels per task (bc, dart, dagger), filtered_bc keeps at most that
-# many of the policy's own frames, residual_rl collects algo.rl_frames env steps per task;
+# many of the policy's own frames, residual_rl collects its rl_frames env steps per task;
 # every BC-type arm fine-tunes algo.finetune_steps gradient steps.
 defaults:
   - override /task: suite_default
   - override /audit: thin
 name: compare_interventions
 stages: 1
-arms: [bc, dart, dart_twin, dagger, dagger_twin, filtered_bc, filtered_bc_twin,
-       residual_rl, residual_rl_twin]
+arms:
+  - {algo: bc}
+  - {algo: dart}
+  - {algo: dart, resets: initial_states}
+  - {algo: dagger}
+  - {algo: dagger, resets: initial_states}
+  - {algo: filtered_bc}
+  - {algo: filtered_bc, resets: initial_states}
+  - {algo: residual_rl, overrides: {rl_frames: 3000}}
+  - {algo: residual_rl, resets: initial_states, overrides: {rl_frames: 3000}}
 demos:
   n_train: 40
   n_audit: 8
@@ -24,4 +32,3 @@ algo:
   n_episodes: 100
   label_budget: 3000
   finetune_steps: 1000
-  rl_frames: 3000

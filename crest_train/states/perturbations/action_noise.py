@@ -13,16 +13,16 @@ from __future__ import annotations
 import numpy as np
 
 from crest_train.envs.base import SimEnv
-from crest_train.envs.experts import make_expert
 from crest_train.states.fidelity import capture, measure_change
-from crest_train.states.perturbations import register_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
+from crest_train.tasks import make_expert
 
 ARM_DIMS = 6
 """Action dims perturbed: the OSC_POSE delta (dx, dy, dz, droll, dpitch, dyaw)."""
 HANDOFF_STEPS = 1
 
 
-@register_perturbation("action_noise")
+@PERTURBATIONS.register("action_noise")
 def action_noise(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
     """Execute one noisy expert action in place.
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 from crest_train.envs.base import SimEnv
-from crest_train.envs.experts.common import servo
 from crest_train.states.fidelity import capture, measure_change
-from crest_train.states.perturbations import register_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
+from crest_train.tasks.control import servo
 
 HANDOFF_STEPS = 10
 """K: OSC delta steps spent realizing the target (the paper's K = 10)."""
@@ -48,7 +48,7 @@ def target_pose(env: SimEnv, q_target: np.ndarray) -> tuple[np.ndarray, np.ndarr
         env.restore(state)
 
 
-@register_perturbation("controller_realized")
+@PERTURBATIONS.register("controller_realized")
 def controller_realized(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
     """Realize an arm-joint perturbation through ``HANDOFF_STEPS`` OSC steps, in place.
 

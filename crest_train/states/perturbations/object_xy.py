@@ -12,7 +12,7 @@ import numpy as np
 
 from crest_train.envs.base import SimEnv
 from crest_train.states.fidelity import capture, measure_change
-from crest_train.states.perturbations import register_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
 
 
 def object_xy_addresses(env: SimEnv) -> np.ndarray:
@@ -40,7 +40,7 @@ def object_xy_addresses(env: SimEnv) -> np.ndarray:
     return np.asarray(addrs, dtype=np.int64)
 
 
-@register_perturbation("object_xy")
+@PERTURBATIONS.register("object_xy")
 def object_xy(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
     """Shift every object horizontally in place.
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from crest_train.envs.base import SimEnv
 from crest_train.states.fidelity import capture, measure_change
-from crest_train.states.perturbations import register_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
 
 
 def perturb_arm_joints(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
@@ -40,7 +40,7 @@ def perturb_arm_joints(env: SimEnv, sigma: float, rng: np.random.Generator) -> d
     return measure_change(env, before)
 
 
-@register_perturbation("robot_joint")
+@PERTURBATIONS.register("robot_joint")
 def robot_joint(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
     """Perturb arm joints of a verified mid-task state in place.
 

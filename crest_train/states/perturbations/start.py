@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 from crest_train.envs.base import SimEnv
-from crest_train.states.perturbations import register_perturbation
+from crest_train.states.perturbations import PERTURBATIONS
 from crest_train.states.perturbations.robot_joint import perturb_arm_joints
 
 
-@register_perturbation("start")
+@PERTURBATIONS.register("start")
 def start(env: SimEnv, sigma: float, rng: np.random.Generator) -> dict[str, float]:
     """Perturb the arm joints of an initial state in place.
 

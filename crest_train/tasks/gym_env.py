@@ -1,8 +1,9 @@
-"""gymnasium wrapper over a ``SimEnv``: sparse success reward, terminated on success.
+"""gymnasium wrapper over a task's ``SimEnv``: sparse success reward, terminated on success.
 
-Registered ids (at import of ``crest_train.envs``), one per ``TaskSpec.gym_id``:
+Importing this module registers one id per task plugin's ``Task.gym_id``:
 ``crest_train/Lift-v0``, ``crest_train/Stack-v0``, ``crest_train/PickPlaceCan-v0``,
-``crest_train/Door-v0``.
+``crest_train/Door-v0`` (or name the module in the id:
+``gymnasium.make("crest_train.tasks.gym_env:crest_train/Lift-v0")``).
 """
 
 from __future__ import annotations
@@ -14,12 +15,10 @@ import numpy as np
 from gymnasium import spaces
 
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation
-from crest_train.envs.tasks import TASK_SPECS
+from crest_train.tasks import TASKS, make_env
 
-GYM_IDS = {name: spec.gym_id for name, spec in TASK_SPECS.items() if spec.gym_id}
+GYM_IDS = {name: task.gym_id for name, task in TASKS.items() if task.gym_id}
 """Task name -> gymnasium id."""
-
-_OBS_DIMS = {"lift": (9, 10), "stack": (9, 23), "pick_place_can": (9, 14), "door": (9, 14)}
 
 
 class CrestGymEnv(gymnasium.Env):
@@ -41,8 +40,6 @@ class CrestGymEnv(gymnasium.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, task: str = "lift", horizon: int | None = None, **env_kwargs):
-        from crest_train.envs.registry import make_env
-
         self.sim_env = make_env(task, horizon=horizon, **env_kwargs)
         self.horizon = self.sim_env.horizon
         self.action_space = spaces.Box(
@@ -52,7 +49,7 @@ class CrestGymEnv(gymnasium.Env):
         self._t = 0
 
     def _obs_space(self, task: str) -> spaces.Dict:
-        dims = _OBS_DIMS.get(task)
+        dims = TASKS.get(task).obs_dims
         if dims is None:
             obs = self.sim_env.observation()
             dims = (obs[STATE_KEY].shape[0], obs[ENV_STATE_KEY].shape[0])
@@ -88,9 +85,9 @@ class CrestGymEnv(gymnasium.Env):
 
 def _register() -> None:
     for task, gym_id in GYM_IDS.items():
-        if task in TASK_SPECS and gym_id not in gymnasium.registry:
+        if gym_id not in gymnasium.registry:
             gymnasium.register(
-                id=gym_id, entry_point="crest_train.envs.gym_env:CrestGymEnv", kwargs={"task": task}
+                id=gym_id, entry_point=f"{__name__}:CrestGymEnv", kwargs={"task": task}
             )
 
 

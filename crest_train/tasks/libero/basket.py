@@ -2,8 +2,8 @@
 
 Tasks: every goal of the BDDL file is ``(In <object> <basket>_contain_region)`` for one
 basket (all ten ``libero_object`` tasks; ``libero_10`` tasks 0, 1 and 7, two objects each:
-``BASKET_TASKS``). LIBERO's ``In`` holds when the object's body origin lies in the contain
-region's box (about the basket's inside up to its rim), whether the object is held or not.
+``tasks.libero.BASKET_TASKS``). LIBERO's ``In`` holds when the object's body origin lies in the
+contain region's box (about the basket's inside up to its rim), whether the object is held or not.
 
 Geometry comes from the collision geoms, never from body origins (mesh origins are not object
 centres): each object's oriented box (``object_box``: the geoms' bounding boxes in the object's
@@ -45,28 +45,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crest_train.envs.experts.common import (
+from crest_train.tasks.control import (
     CLOSE,
     OPEN,
+    ScriptedExpert,
+    Target,
+    down_mat,
+    heading,
+    wrap,
+)
+from crest_train.tasks.grasping import (
     GraspParams,
     GraspPlanner,
     GripView,
     Plan,
     carry_to,
-    down_mat,
     grip_view,
-    heading,
-    servo,
-    wrap,
 )
-
-BASKET_TASKS = (
-    *(f"libero_object/{i}" for i in range(10)),
-    "libero_10/0",
-    "libero_10/1",
-    "libero_10/7",
-)
-"""LIBERO tasks whose goal is only ``In <object> <basket>_contain_region`` (checked at run)."""
 
 HAND_ABOVE_GRIP = 0.031
 """Height of the Panda hand's lowest face above the grip site (pointing down), metres."""
@@ -254,7 +249,7 @@ class _Scene:
     geoms: dict[str, np.ndarray]
 
 
-class LiberoBasketExpert:
+class LiberoBasketExpert(ScriptedExpert):
     """Scripted expert putting every goal object of a LIBERO basket task into the basket.
 
     Args:
@@ -263,26 +258,24 @@ class LiberoBasketExpert:
             position gain and the grasp depth.
     """
 
-    def __init__(
-        self,
-        params: LiberoBasketExpertParams | None = None,
-        rng: np.random.Generator | None = None,
-    ):
-        self.params = params or LiberoBasketExpertParams()
-        if rng is not None:
-            p = self.params
-            p.pos_gain *= rng.uniform(0.8, 1.25)
-            p.grasp.hover *= rng.uniform(0.8, 1.25)
-            p.grasp_depth *= rng.uniform(0.8, 1.2)
+    params_class = LiberoBasketExpertParams
+
+    def vary(self, rng: np.random.Generator) -> None:
+        """Position gain and hover height x U(0.8, 1.25), grasp depth x U(0.8, 1.2)."""
+        super().vary(rng)
+        self.params.grasp.hover *= rng.uniform(0.8, 1.25)
+        self.params.grasp_depth *= rng.uniform(0.8, 1.2)
+
+    def setup(self) -> None:
+        """No scene read yet (``_read_scene`` at the first action)."""
         self._scene: _Scene | None = None
-        self.reset()
 
     def reset(self) -> None:
         """Forget the short-term memory (call at episode start or when taking over)."""
+        super().reset()
         self._planners: dict[str, GraspPlanner] = {}
         self._grasp_keys: dict[str, tuple] = {}
         self._releasing = False
-        self.phase = "approach"
         self.target: str | None = None
 
     # ------------------------------------------------------------------ scene
@@ -322,12 +315,8 @@ class LiberoBasketExpert:
         return bool(states[scene.region].check_contain(states[name]))
 
     # ------------------------------------------------------------------ action
-    def action(self, env) -> np.ndarray:
-        """The expert's action (7,) in [-1, 1] for the env's current state.
-
-        Args:
-            env: a ``LiberoEnv`` of a basket task; its sim state is read, never changed.
-        """
+    def plan(self, env) -> Target:
+        """The target of the current state of a ``LiberoEnv`` of a basket task (read only)."""
         scene = self._read_scene(env)
         boxes = self._boxes(env, scene)
         rs, gripper = env.env, env.robot.gripper
@@ -341,17 +330,15 @@ class LiberoBasketExpert:
             name = next((n for n in scene.goals if not self.in_basket(env, n)), None)
         self.target = name
         if name is None:
-            self.phase, target, grip, yaw = self._done(env, basket)
+            phase, target, grip, yaw = self._done(env, basket)
         elif not held and self._low_over(eef, basket, boxes[name]):
-            self.phase, grip, yaw = "retreat", OPEN, heading(env.eef_mat())
+            phase, grip, yaw = "retreat", OPEN, heading(env.eef_mat())
             target = np.array([*eef[:2], self._hand_clear_z(boxes, name)])
         else:
-            self.phase, target, grip, yaw = self._pick_place(env, scene, boxes, basket, name)
+            phase, target, grip, yaw = self._pick_place(env, scene, boxes, basket, name)
         own = heading(env.eef_mat())
         q7 = float(env.qpos()[env.arm_qpos_indices[6]])
-        mat = down_mat(own + turn(yaw - own, q7, self.params.wrist_range))
-        p = self.params
-        return servo(env, target, mat, grip, p.pos_gain, p.rot_gain)
+        return phase, target, down_mat(own + turn(yaw - own, q7, self.params.wrist_range)), grip
 
     def _done(self, env, basket: _Basket) -> tuple[str, np.ndarray, float, float]:
         """Everything is in: hold still above the rim, open."""

@@ -1,71 +1,25 @@
-"""Shared pieces of the pick-style scripted experts (stack, pick_place_can).
+"""Top-down grasping shared by the pick experts (lift, stack, pick_place_can, LIBERO's basket).
 
-``GraspPlanner`` is the lift expert's closed-loop grasp logic (hover, open, descend, close,
-re-open after closing on nothing) generalised to any object; what to do once the object is
-held is the caller's (``carry``). ``servo`` turns a grip-site target pose into an OSC_POSE
-action. World frame, metres, radians.
+``GraspPlanner`` is the closed-loop grasp (hover, open, descend, close, re-open after closing
+on nothing) of any object, with an optional offset of the first hover point (the demo
+variation's hook); what to do once the object is held is the caller's (``carry``).
+``GraspingExpert`` is the base of the experts that grasp one object with one planner: its
+params (``pos_gain``, ``rot_gain``, ``grasp``), their seeded variation, the approach-offset
+hook and the release hysteresis. World frame, metres, radians.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks.control import CLOSE, OPEN, ScriptedExpert
 
-DOWN = np.array([0.0, 0.0, -1.0])
-OPEN, CLOSE = -1.0, 1.0
-
-
-def servo(
-    env: RobosuiteEnv,
-    target: np.ndarray,
-    target_mat: np.ndarray,
-    grip: float,
-    pos_gain: float,
-    rot_gain: float,
-) -> np.ndarray:
-    """Proportional OSC_POSE action (7,) driving the grip site to ``target`` / ``target_mat``.
-
-    Args:
-        env: the env whose end effector is servoed.
-        target: grip-site target position, metres (3,).
-        target_mat: grip-site target orientation, rotation matrix (3, 3).
-        grip: gripper command (-1 open, +1 close).
-        pos_gain: action per metre of position error.
-        rot_gain: action per radian of orientation error.
-    """
-    pos = np.clip(pos_gain * (target - env.eef_pos()), -1.0, 1.0)
-    rot_err = Rotation.from_matrix(target_mat @ env.eef_mat().T).as_rotvec()
-    rot = np.clip(rot_gain * rot_err, -1.0, 1.0)
-    return np.concatenate([pos, rot, [grip]])
-
-
-def wrap(angle: float, period: float) -> float:
-    """Wrap ``angle`` (radians) into [-period / 2, period / 2)."""
-    return (angle + period / 2) % period - period / 2
-
-
-def down_mat(yaw: float) -> np.ndarray:
-    """Gripper pointing down with its x axis at heading ``yaw`` (radians)."""
-    x_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    return np.column_stack([x_axis, np.cross(DOWN, x_axis), DOWN])
-
-
-def heading(mat: np.ndarray) -> float:
-    """Heading (radians) of a frame's x axis projected on the table."""
-    return float(np.arctan2(mat[1, 0], mat[0, 0]))
-
-
-def box_down_mat(obj_mat: np.ndarray, eef_mat: np.ndarray) -> np.ndarray:
-    """Pointing down, the x axis on the box face direction nearest to the gripper's own."""
-    horizontal = obj_mat[:, np.argmin(np.abs(obj_mat[2]))]
-    face = np.arctan2(horizontal[1], horizontal[0])
-    own = heading(eef_mat)
-    return down_mat(own + wrap(face - own, np.pi / 2))
+if TYPE_CHECKING:
+    from crest_train.envs.robosuite_env import RobosuiteEnv
 
 
 @dataclass(frozen=True)
@@ -239,3 +193,57 @@ def carry_to(v: GripView, goal: np.ndarray, clear_z: float, xy_tol: float) -> np
     elif off > xy_tol:
         obj_goal[2] = max(v.obj[2], goal[2])
     return v.eef + (obj_goal - v.obj)
+
+
+class GraspingExpert(ScriptedExpert):
+    """Base of the experts that grasp one object top-down with one ``GraspPlanner``.
+
+    ``params_class`` has ``pos_gain``, ``rot_gain`` and ``grasp`` (``GraspParams``). The
+    default seeded variation scales the position gain, then the hover height, by
+    U(0.8, 1.25) each.
+
+    Attributes:
+        approach_offset: horizontal offset (2,), metres, of the first hover point, or None
+            (``GraspPlanner.approach_offset``; the demo variation's hook).
+    """
+
+    def vary(self, rng: np.random.Generator) -> None:
+        """Position gain, then hover height, x U(0.8, 1.25) each."""
+        super().vary(rng)
+        self.params.grasp.hover *= rng.uniform(0.8, 1.25)
+
+    def setup(self) -> None:
+        """The grasp planner (over the final params)."""
+        self._grasp = GraspPlanner(self.params.grasp)
+
+    @property
+    def approach_offset(self) -> np.ndarray | None:
+        """Horizontal offset (2,), metres, of the first hover point (``GraspPlanner``)."""
+        return self._grasp.approach_offset
+
+    @approach_offset.setter
+    def approach_offset(self, offset: np.ndarray | None) -> None:
+        self._grasp.approach_offset = offset
+
+    def reset(self) -> None:
+        """Forget the grasp memory and the release hysteresis; re-arm the approach offset."""
+        super().reset()
+        self._grasp.reset()
+        self._releasing = False
+
+    def release_or_grasp(
+        self, v: GripView, placed: Callable[[float], bool], carry: Callable[[GripView], Plan]
+    ) -> Plan:
+        """Open where the held object is placed, else grasp it and ``carry`` it.
+
+        Args:
+            v: current view of the object.
+            placed: ``placed(slack)``: whether the held object is placed, its tolerances x
+                ``slack`` (2 once releasing, so a release is not undone by a small slip).
+            carry: plans once the object is held closed (``GraspPlanner.plan``).
+        """
+        if v.grasped and placed(2.0 if self._releasing else 1.0):
+            self._releasing = True
+            return "release", v.eef.copy(), OPEN
+        self._releasing = False
+        return self._grasp.plan(v, carry)

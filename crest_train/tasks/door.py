@@ -1,4 +1,4 @@
-"""Closed-loop privileged scripted expert for robosuite Door (latched, ``use_latch=True``).
+"""Door (robosuite ``Door``, latched: ``use_latch=True``): open it; its scripted expert.
 
 A top-down grasp does not fit (the Panda hand is ~21 cm across its fingers' travel), so the
 lever is grasped from the front: the gripper points into the door along the latch axis with
@@ -11,13 +11,34 @@ holding the lever turned. A lever that slips out is re-approached from wherever 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from crest_train.envs.experts.common import CLOSE, OFFSET_TOL, OPEN, servo
-from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.envs.spec import TaskSpec
+from crest_train.tasks.base import robosuite_task
+from crest_train.tasks.control import CLOSE, OPEN, ScriptedExpert, Target
+from crest_train.tasks.grasping import OFFSET_TOL
+from crest_train.tasks.variation import DEFAULT_VARIATION
+
+SPEC = TaskSpec(
+    name="door",
+    env_name="Door",  # use_latch=True (robosuite default)
+    horizon=300,
+    # The door has no free joint: its hinge and latch are hinge joints (in qpos), and its
+    # placement is a model body pose (``model.body_pos``), not a joint.
+    object_joints=(),
+    env_state_keys=(  # == "object-state" (14)
+        "door_pos",
+        "handle_pos",
+        "door_to_eef_pos",
+        "handle_to_eef_pos",
+        "hinge_qpos",
+        "handle_qpos",
+    ),
+    success_doc="door hinge opened more than 0.3 rad",
+)
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -76,7 +97,7 @@ class _View:
     grasped: bool
 
 
-def _view(env: RobosuiteEnv) -> _View:
+def _view(env) -> _View:
     rs, data, robot = env.env, env.sim.data, env.robot
     latch_id = rs.object_body_ids["latch"]
     hinge_id = env.sim.model.joint_name2id(rs.door.joints[0])
@@ -124,7 +145,7 @@ def _rotate(point: np.ndarray, mat: np.ndarray, centre: np.ndarray, rotvec: np.n
     return centre + rot @ (point - centre), rot @ mat
 
 
-class DoorExpert:
+class DoorExpert(ScriptedExpert):
     """Scripted door expert: front-grasp the lever, turn it down, pull the door open.
 
     Args:
@@ -139,38 +160,30 @@ class DoorExpert:
             ``reset`` re-arms it.
     """
 
+    params_class = DoorExpertParams
     approach_offset: np.ndarray | None = None
 
-    def __init__(
-        self, params: DoorExpertParams | None = None, rng: np.random.Generator | None = None
-    ):
-        self.params = params or DoorExpertParams()
-        if rng is not None:
-            self.params.pos_gain *= rng.uniform(0.8, 1.25)
-            self.params.grip_radius += rng.uniform(-0.01, 0.01)
-        self.reset()
+    def vary(self, rng: np.random.Generator) -> None:
+        """Position gain x U(0.8, 1.25), then the grasp radius + U(-1, 1) cm."""
+        super().vary(rng)
+        self.params.grip_radius += rng.uniform(-0.01, 0.01)
 
     def reset(self) -> None:
-        """Forget the short-term memory (call at episode start or when taking over)."""
+        """Forget the short-term memory; re-arm the approach offset."""
+        super().reset()
         self._closing = False
         self._held = False
         self._reopen = 0
         self._offset_pending = True
-        self.phase = "approach"
 
-    def action(self, env: RobosuiteEnv) -> np.ndarray:
-        """The expert's action (7,) in [-1, 1] for the env's current state.
-
-        Args:
-            env: a door ``RobosuiteEnv``; its sim state is read, never changed.
-        """
-        v = _view(env)
-        self.phase, target, mat, grip = self._plan(v)
-        if self.phase not in ("line_up", "reopen"):  # past lining up: the offset is spent
+    def plan(self, env) -> Target:
+        """Grasp the lever from the front, turn it, pull the door (a door env)."""
+        target = self._plan(_view(env))
+        if target[0] not in ("line_up", "reopen"):  # past lining up: the offset is spent
             self._offset_pending = False
-        return servo(env, target, mat, grip, self.params.pos_gain, self.params.rot_gain)
+        return target
 
-    def _plan(self, v: _View) -> tuple[str, np.ndarray, np.ndarray, float]:
+    def _plan(self, v: _View) -> Target:
         p = self.params
         # Contacts flicker while turning: a closed hand still on the lever keeps holding it.
         held = self._held and v.closedness >= p.grasp_closed and _lever_dist(v) < p.keep_tol
@@ -182,7 +195,7 @@ class DoorExpert:
             return "squeeze", v.eef.copy(), _grip_mat(v), CLOSE
         return self._approach(v)
 
-    def _turn_or_pull(self, v: _View) -> tuple[str, np.ndarray, np.ndarray, float]:
+    def _turn_or_pull(self, v: _View) -> Target:
         p = self.params
         axis = p.turn_sign * v.latch_mat[:, 1]  # latch joint axis, signed as the turn
         done = p.turn_sign * v.lever_turn
@@ -193,7 +206,7 @@ class DoorExpert:
         target, mat = _rotate(target, mat, v.hinge_anchor, p.pull_step * v.hinge_axis)
         return "pull", target, mat, CLOSE
 
-    def _approach(self, v: _View) -> tuple[str, np.ndarray, np.ndarray, float]:
+    def _approach(self, v: _View) -> Target:
         p = self.params
         mat = _grip_mat(v)
         approach = mat[:, 2]
@@ -223,3 +236,16 @@ class DoorExpert:
         if lateral < p.line_tol and -p.standoff - 0.02 < depth < 0.01:
             return "move_in", grasp_at, mat, OPEN
         return "line_up", pre, mat, OPEN
+
+
+TASK = robosuite_task(
+    SPEC,
+    expert=DoorExpert,
+    instruction="open the door",
+    obs_dims=(9, 14),
+    gym_id="crest_train/Door-v0",
+    # The door grasp needs a large re-orientation from the start pose; a turned wrist at the
+    # via point sends joint 6 to its limit on the way (line_up stalls), and the door expert's
+    # target orientation does not depend on the heading anyway.
+    variation=replace(DEFAULT_VARIATION, via_yaw=(0.0, 0.0)),
+)

@@ -19,26 +19,28 @@ box the pick experts grasp (they take the face nearest to their own heading).
 
 Approach-offset hook: each expert has an ``approach_offset`` attribute (``None`` by default,
 (2,) metres when set). Lift, stack and pick_place_can first hover over ``object + offset``
-(horizontal, ``common.OFFSET_RISE`` above their hover height), then over the object; door
+(horizontal, ``grasping.OFFSET_RISE`` above their hover height), then over the object; door
 first goes to its pre-grasp point shifted ``offset[0]`` across the approach and
 ``|offset[1]|`` further back from the door, then to the true one. Experts without the
 attribute are simply not offset.
 
-Defaults: ``default_variation(task)`` (``DEFAULT_VARIATION``; door without the heading change,
-``TASK_VARIATIONS``), measured in experiments/experts.md.
+Defaults: ``default_variation(task)``: the task plugin's ``Task.variation``, else
+``DEFAULT_VARIATION`` (door: without the heading change), measured in experiments/experts.md.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from crest_train.envs.experts import make_expert
-from crest_train.envs.experts.common import OPEN, servo
-from crest_train.envs.robosuite_env import RobosuiteEnv
+from crest_train.tasks import TASKS, make_expert
+from crest_train.tasks.control import OPEN, servo
+
+if TYPE_CHECKING:
+    from crest_train.envs.robosuite_env import RobosuiteEnv
 
 VARIATION_STREAM = 20_000
 """First entropy word of the variation generators (measure.py's action noise uses 10_000)."""
@@ -102,18 +104,11 @@ class DemoVariation:
 DEFAULT_VARIATION = DemoVariation()
 """The default ``DemoVariation`` (its field defaults; measured in experiments/experts.md)."""
 
-TASK_VARIATIONS: dict[str, DemoVariation] = {
-    # The door grasp needs a large re-orientation from the start pose; a turned wrist at the
-    # via point sends joint 6 to its limit on the way (line_up stalls), and the door expert's
-    # target orientation does not depend on the heading anyway.
-    "door": replace(DEFAULT_VARIATION, via_yaw=(0.0, 0.0)),
-}
-"""Task -> its default ``DemoVariation`` where it differs from ``DEFAULT_VARIATION``."""
-
 
 def default_variation(task: str) -> DemoVariation:
-    """The default ``DemoVariation`` of ``task`` (``TASK_VARIATIONS``, else the default)."""
-    return TASK_VARIATIONS.get(task, DEFAULT_VARIATION)
+    """The default ``DemoVariation`` of ``task``: its plugin's, else ``DEFAULT_VARIATION``."""
+    plugin = TASKS.find(task)
+    return DEFAULT_VARIATION if plugin is None or plugin.variation is None else plugin.variation
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,9 @@
-"""Closed-loop privileged scripted expert for robosuite Stack (cubeA onto cubeB).
+"""Stack (robosuite ``Stack``): cubeA onto cubeB; its closed-loop privileged scripted expert.
 
 The phase is inferred from the sim state at every call: cubeA resting on cubeB and released
--> back off upwards; cubeA held -> carry it (tracking the cube, not the hand) over cubeB,
-lower it and open; otherwise grasp cubeA (``GraspPlanner``: hover, open, descend, close,
-re-open after a miss). A cube that slips is simply grasped again.
+-> back off upwards; cubeA held low over cubeB -> open; cubeA held -> carry it (tracking the
+cube, not the hand) over cubeB and lower it; otherwise grasp cubeA (``GraspPlanner``: hover,
+open, descend, close, re-open after a miss). A cube that slips is simply grasped again.
 """
 
 from __future__ import annotations
@@ -12,18 +12,34 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crest_train.envs.experts.common import (
-    OPEN,
+from crest_train.envs.spec import TaskSpec
+from crest_train.tasks.base import robosuite_task
+from crest_train.tasks.control import OPEN, Target, box_down_mat
+from crest_train.tasks.grasping import (
+    GraspingExpert,
     GraspParams,
-    GraspPlanner,
     GripView,
     Plan,
-    box_down_mat,
     carry_to,
     grip_view,
-    servo,
 )
-from crest_train.envs.robosuite_env import RobosuiteEnv
+
+SPEC = TaskSpec(
+    name="stack",
+    env_name="Stack",
+    horizon=250,
+    object_joints=("cubeA_joint0", "cubeB_joint0"),
+    env_state_keys=(  # == "object-state" (23)
+        "cubeA_pos",
+        "cubeA_quat",
+        "cubeB_pos",
+        "cubeB_quat",
+        "gripper_to_cubeA",
+        "gripper_to_cubeB",
+        "cubeA_to_cubeB",
+    ),
+    success_doc="cubeA 4 cm above the table, touching cubeB, not grasped",
+)
 
 CUBE_A_HALF, CUBE_B_HALF = 0.02, 0.025
 """Half sizes of robosuite Stack's cubes, metres."""
@@ -52,7 +68,7 @@ class StackExpertParams:
     release_dz: float = 0.01
 
 
-class StackExpert:
+class StackExpert(GraspingExpert):
     """Scripted stack expert.
 
     Args:
@@ -60,52 +76,24 @@ class StackExpert:
         rng: optional generator for small seeded variations of hover height and position gain.
     """
 
-    def __init__(
-        self, params: StackExpertParams | None = None, rng: np.random.Generator | None = None
-    ):
-        self.params = params or StackExpertParams()
-        if rng is not None:
-            self.params.pos_gain *= rng.uniform(0.8, 1.25)
-            self.params.grasp.hover *= rng.uniform(0.8, 1.25)
-        self._grasp = GraspPlanner(self.params.grasp)
-        self.reset()
+    params_class = StackExpertParams
 
-    @property
-    def approach_offset(self) -> np.ndarray | None:
-        """Horizontal offset (2,), metres, of the first hover point (``GraspPlanner``)."""
-        return self._grasp.approach_offset
-
-    @approach_offset.setter
-    def approach_offset(self, offset: np.ndarray | None) -> None:
-        self._grasp.approach_offset = offset
-
-    def reset(self) -> None:
-        """Forget the short-term memory (call at episode start or when taking over)."""
-        self._grasp.reset()
-        self._releasing = False
-        self.phase = "approach"
-
-    def action(self, env: RobosuiteEnv) -> np.ndarray:
-        """The expert's action (7,) in [-1, 1] for the env's current state.
-
-        Args:
-            env: a stack ``RobosuiteEnv``; its sim state is read, never changed.
-        """
+    def plan(self, env) -> Target:
+        """Retreat once stacked, open once placed, else grasp and carry cubeA (a stack env)."""
         rs, data = env.env, env.sim.data
         cube_b = data.body_xpos[rs.cubeB_body_id].copy()
         view = grip_view(env, data.body_xpos[rs.cubeA_body_id], rs.cubeA)
         if self._stacked(view, cube_b):
             plan = ("retreat", np.array([*view.eef[:2], view.obj[2] + 0.08]), OPEN)
-        elif view.grasped and self._placed(view, cube_b, 2.0 if self._releasing else 1.0):
-            self._releasing = True
-            plan = ("release", view.eef.copy(), OPEN)
         else:
-            self._releasing = False
-            plan = self._grasp.plan(view, lambda v: self._carry(v, cube_b))
-        self.phase, target, grip = plan
+            plan = self.release_or_grasp(
+                view,
+                lambda slack: self._placed(view, cube_b, slack),
+                lambda v: self._carry(v, cube_b),
+            )
+        phase, target, grip = plan
         mat_a = data.body_xmat[rs.cubeA_body_id].reshape(3, 3)
-        p = self.params
-        return servo(env, target, box_down_mat(mat_a, env.eef_mat()), grip, p.pos_gain, p.rot_gain)
+        return phase, target, box_down_mat(mat_a, env.eef_mat()), grip
 
     def _stacked(self, v: GripView, cube_b: np.ndarray) -> bool:
         """Whether cubeA rests on cubeB and is not held."""
@@ -126,3 +114,12 @@ class StackExpert:
         aligned = np.linalg.norm(v.obj[:2] - cube_b[:2]) < p.place_xy_tol
         target = carry_to(v, goal, rest + p.clearance, p.place_xy_tol)
         return ("lower" if aligned else "carry"), target, 1.0
+
+
+TASK = robosuite_task(
+    SPEC,
+    expert=StackExpert,
+    instruction="stack the red cube on the green cube",
+    obs_dims=(9, 23),
+    gym_id="crest_train/Stack-v0",
+)

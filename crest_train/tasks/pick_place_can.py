@@ -1,4 +1,4 @@
-"""Closed-loop privileged scripted expert for robosuite PickPlaceCan (can into its bin).
+"""PickPlaceCan (robosuite ``PickPlaceCan``): the can into its bin; its scripted expert.
 
 The phase is inferred from the sim state at every call: the can rests in its target bin
 quadrant and is released -> back off upwards (success needs the grip site >= 7 cm from the
@@ -16,18 +16,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crest_train.envs.experts.common import (
-    OPEN,
+from crest_train.envs.spec import TaskSpec
+from crest_train.tasks.base import robosuite_task
+from crest_train.tasks.control import OPEN, Target, box_down_mat
+from crest_train.tasks.grasping import (
+    GraspingExpert,
     GraspParams,
-    GraspPlanner,
     GripView,
     Plan,
-    box_down_mat,
     carry_to,
     grip_view,
-    servo,
 )
-from crest_train.envs.robosuite_env import RobosuiteEnv
+
+SPEC = TaskSpec(
+    name="pick_place_can",
+    env_name="PickPlaceCan",  # PickPlace(single_object_mode=2, object_type="can")
+    horizon=300,
+    # The other three objects' joints exist but robosuite parks them at (10, 10, 10).
+    object_joints=("Can_joint0",),
+    env_state_keys=("Can_pos", "Can_quat", "Can_to_robot0_eef_pos", "Can_to_robot0_eef_quat"),
+    helper_keys=("world_pose_in_gripper",),  # read by Can_to_robot0_eef_{pos,quat}
+    success_doc="can in its bin quadrant, < 10 cm above the bin, grip site >= 7 cm away",
+)
 
 CAN_HALF_HEIGHT = 0.04
 """Half height of robosuite's can, metres (its radius is 0.025)."""
@@ -58,7 +68,7 @@ class PickPlaceCanExpertParams:
     retreat_z: float = 0.12
 
 
-class PickPlaceCanExpert:
+class PickPlaceCanExpert(GraspingExpert):
     """Scripted pick-place-can expert.
 
     Args:
@@ -68,53 +78,26 @@ class PickPlaceCanExpert:
             than the default is at the edge of the arm's reach).
     """
 
-    def __init__(
-        self,
-        params: PickPlaceCanExpertParams | None = None,
-        rng: np.random.Generator | None = None,
-    ):
-        self.params = params or PickPlaceCanExpertParams()
-        if rng is not None:
-            p = self.params
-            p.pos_gain *= rng.uniform(0.8, 1.25)
-            p.grasp.hover *= rng.uniform(0.8, 1.25)
-            shift = rng.uniform([-0.01, -0.01], [0.0, 0.0])
-            p.goal_shift = tuple(np.add(p.goal_shift, shift))
-        self._grasp = GraspPlanner(self.params.grasp)
-        self.reset()
+    params_class = PickPlaceCanExpertParams
 
-    @property
-    def approach_offset(self) -> np.ndarray | None:
-        """Horizontal offset (2,), metres, of the first hover point (``GraspPlanner``)."""
-        return self._grasp.approach_offset
+    def vary(self, rng: np.random.Generator) -> None:
+        """Position gain and hover height, then the goal up to 1 cm towards the robot."""
+        super().vary(rng)
+        shift = rng.uniform([-0.01, -0.01], [0.0, 0.0])
+        self.params.goal_shift = tuple(np.add(self.params.goal_shift, shift))
 
-    @approach_offset.setter
-    def approach_offset(self, offset: np.ndarray | None) -> None:
-        self._grasp.approach_offset = offset
-
-    def reset(self) -> None:
-        """Forget the short-term memory (call at episode start or when taking over)."""
-        self._grasp.reset()
-        self._releasing = False
-        self.phase = "approach"
-
-    def action(self, env: RobosuiteEnv) -> np.ndarray:
-        """The expert's action (7,) in [-1, 1] for the env's current state.
-
-        Args:
-            env: a pick_place_can ``RobosuiteEnv``; its sim state is read, never changed.
-        """
+    def plan(self, env) -> Target:
+        """Retreat once placed and released, else grasp, carry and release the can."""
         rs = env.env
         can = rs.objects[rs.object_id]
         view = grip_view(env, env.sim.data.body_xpos[rs.obj_body_id[can.name]], can)
         goal = self._goal(rs)
-        self.phase, target, grip = self._plan(view, goal, rs.not_in_bin(view.obj, rs.object_id))
-        p = self.params
+        phase, target, grip = self._plan(view, goal, rs.not_in_bin(view.obj, rs.object_id))
         mat = box_down_mat(np.eye(3), env.eef_mat())  # the can is round: keep a square heading
-        return servo(env, target, mat, grip, p.pos_gain, p.rot_gain)
+        return phase, target, mat, grip
 
     def _goal(self, rs) -> np.ndarray:
-        """Can-centre place goal: shifted quadrant centre, ``drop`` above the bin floor."""
+        """Can-centre place goal (3,): shifted quadrant centre, ``drop`` above the bin floor."""
         centre = rs.target_bin_placements[rs.object_id]
         floor = rs.bin2_pos[2] + 0.02  # bin floor top, as the can rests at reset
         xy = centre[:2] + np.asarray(self.params.goal_shift)
@@ -125,16 +108,24 @@ class PickPlaceCanExpert:
         if not v.grasped and not outside:
             self._releasing = False
             return "retreat", np.array([*v.eef[:2], v.obj[2] + p.retreat_z]), OPEN
-        slack = 2.0 if self._releasing else 1.0
-        over = np.linalg.norm(v.obj[:2] - goal[:2]) < slack * p.place_xy_tol
-        if v.grasped and over and v.obj[2] < goal[2] + slack * 0.015:
-            self._releasing = True
-            return "release", v.eef.copy(), OPEN
-        self._releasing = False
-        return self._grasp.plan(v, lambda view: self._carry(view, goal))
+
+        def placed(slack: float) -> bool:
+            over = np.linalg.norm(v.obj[:2] - goal[:2]) < slack * p.place_xy_tol
+            return over and v.obj[2] < goal[2] + slack * 0.015
+
+        return self.release_or_grasp(v, placed, lambda view: self._carry(view, goal))
 
     def _carry(self, v: GripView, goal: np.ndarray) -> Plan:
         p = self.params
         target = carry_to(v, goal, p.travel_z, p.place_xy_tol)
         aligned = np.linalg.norm(v.obj[:2] - goal[:2]) < p.place_xy_tol
         return ("lower" if aligned else "carry"), target, 1.0
+
+
+TASK = robosuite_task(
+    SPEC,
+    expert=PickPlaceCanExpert,
+    instruction="pick up the can and place it in its bin",
+    obs_dims=(9, 14),
+    gym_id="crest_train/PickPlaceCan-v0",
+)

@@ -1,0 +1,75 @@
+"""Stage 0: the base policy of a task (a checkpoint, BC on the train demos, or a fixed policy)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from crest_train.config import Config
+
+
+def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
+    """BC on the train demos (saved to ``ckpt`` with ``<ckpt>.train.json``), or reload it.
+
+    Args:
+        cfg: the run's config (``policy`` and ``seed``).
+        train_demos: the train split's demos.
+        ckpt: the checkpoint directory (``checkpoints/0_base``); reloaded when it exists.
+        progress: show a progress bar.
+    """
+    from crest_train.datasets.generate import bc_arrays
+    from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
+    from crest_train.policies import POLICIES, load_policy
+    from crest_train.policies.bc import train_bc
+
+    if ckpt.exists():
+        return load_policy(str(ckpt))
+    t0 = time.time()
+    data = bc_arrays(train_demos, (STATE_KEY, ENV_STATE_KEY))
+    policy = POLICIES.make(cfg.policy.type, data=data, seed=cfg.seed, **cfg.policy.overrides)
+    train_bc(
+        policy,
+        data,
+        steps=cfg.policy.bc_steps,
+        batch_size=cfg.policy.batch_size,
+        seed=cfg.seed,
+        lr=cfg.policy.lr,
+        progress=progress,
+    )
+    policy.save(ckpt)
+    record = {
+        "train_time_s": time.time() - t0,
+        "bc_steps": cfg.policy.bc_steps,
+        "batch_size": cfg.policy.batch_size,
+        "frames": int(data["action"].shape[0]),
+        "demos": len(train_demos),
+    }
+    ckpt.with_suffix(".train.json").write_text(json.dumps(record))
+    return policy
+
+
+def base_policy(cfg: Config, task: str, train_demos, task_dir: Path, envs, progress: bool):
+    """A task's stage-0 policy.
+
+    ``policy.checkpoint`` (a saved directory, ours or LeRobot's) is loaded; a LeRobot type is
+    trained by BC on the train demos (``train_base``); a fixed policy (``zero``, ``expert``,
+    ``remote``, ``openvla_oft_remote``) is built by the policy registry from the config.
+
+    Args:
+        cfg: the run's config (``policy``, ``seed``, ``audit.n_envs``).
+        task: the task name (``%task%`` in ``policy.checkpoint``).
+        train_demos: the train split's demos (BC data).
+        task_dir: the task's run dir (``checkpoints/0_base`` lives there).
+        envs: a callable giving the task's in-process envs (the ``expert`` policy acts in them).
+        progress: show progress bars.
+    """
+    from crest_train.policies import load_policy
+    from crest_train.policies.build import fixed_policy, trainable
+
+    p = cfg.policy
+    if p.checkpoint:
+        return load_policy(p.checkpoint_for(task))
+    if trainable(p.type):
+        return train_base(cfg, train_demos, task_dir / "checkpoints" / "0_base", progress)
+    return fixed_policy(p, envs, cfg.audit.n_envs)

@@ -1,0 +1,143 @@
+"""The config's names resolved against the plugin registries (tasks, policies, algos, ...).
+
+``crest_train.config`` imports nothing of the library, so it checks values only; this module
+checks that every name a config gives is registered (a miss lists the known names), that the
+combination can run (a suite needs per-task checkpoints; stages need a trainable policy), and
+turns the config into what the app runs: the task names and each arm's algo config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from crest_train.config import AlgoConfig, ArmConfig, Config, check, check_name, to_config
+from crest_train.policies.build import trainable
+
+
+def register_configs() -> None:
+    """Store every schema in Hydra's ConfigStore, each algo's own config class included."""
+    from crest_train.algos import algo_schemas
+    from crest_train.config import register_configs as register
+
+    register(algo_schemas())
+
+
+def validated(cfg) -> Config:
+    """The composed DictConfig as a validated :class:`Config`, its names checked.
+
+    Raises:
+        ValueError: ``config error: <field>: <why>``.
+    """
+    obj = to_config(cfg)
+    check_plugins(obj)
+    return obj
+
+
+def task_names(cfg: Config) -> tuple[str, ...]:
+    """The tasks a config runs: a suite's, or the one task named."""
+    from crest_train.tasks import SUITES
+
+    return tuple(SUITES.get(cfg.task.name, (cfg.task.name,)))
+
+
+def check_plugins(cfg: Config) -> None:
+    """Raise a config error for a name no registry knows or a combination that cannot run."""
+    _check_task(cfg.task.name)
+    _check_names(cfg)
+    tasks = task_names(cfg)
+    check(
+        cfg.demos.path is None or len(tasks) == 1,
+        "demos.path",
+        f"one demo file cannot serve the suite '{cfg.task.name}'; pick one task",
+    )
+    _check_checkpoints(cfg, tasks)
+    check(
+        cfg.stages == 0 or trainable(cfg.policy.type),
+        "stages",
+        f"policy '{cfg.policy.type}' cannot be trained; use stages=0 (audit only)",
+    )
+    check(
+        not cfg.arms or trainable(cfg.policy.type),
+        "arms",
+        f"policy '{cfg.policy.type}' cannot be trained; arms need a LeRobot policy",
+    )
+
+
+def _check_task(name: str) -> None:
+    from crest_train.tasks import SUITES, TASKS
+
+    known = [*TASKS.known(), *sorted(SUITES)]
+    check(
+        name in SUITES or TASKS.find(name) is not None,
+        "task",
+        f"unknown task '{name}'; known: {', '.join([*known, *TASKS.patterns()])}",
+    )
+
+
+def _check_names(cfg: Config) -> None:
+    from crest_train.algos import ALGOS
+    from crest_train.policies import POLICIES
+    from crest_train.states.injection import CONSTRUCTIONS
+    from crest_train.states.perturbations import PERTURBATIONS
+    from crest_train.states.reset_source import SIGMA_DISTS
+
+    check_name("policy", cfg.policy.type, POLICIES.known())
+    check_name("audit.family", cfg.audit.family, PERTURBATIONS.known())
+    check_name("audit.construction", cfg.audit.construction, sorted(CONSTRUCTIONS))
+    check_name("algo", cfg.algo.name, ALGOS.known())
+    own = ALGOS.get(cfg.algo.name).config
+    check(
+        type(cfg.algo) is own,
+        "algo.name",
+        f"'{cfg.algo.name}' is configured by {own.__name__} (algo={cfg.algo.name}), "
+        f"not {type(cfg.algo).__name__}",
+    )
+    check_name("algo.reset_family", cfg.algo.reset_family, PERTURBATIONS.known())
+    check_name("algo.reset_sigma_dist", cfg.algo.reset_sigma_dist, SIGMA_DISTS.known())
+    for arm in cfg.arms:
+        check_name("arms", arm.algo, ALGOS.known())
+        arm_algo(cfg.algo, arm)  # its overrides name fields of its algo, with valid values
+
+
+def _check_checkpoints(cfg: Config, tasks: tuple[str, ...]) -> None:
+    ckpt = cfg.policy.checkpoint
+    if ckpt is None:
+        return
+    check(
+        len(tasks) == 1 or "%task%" in ckpt,
+        "policy.checkpoint",
+        "a suite needs one checkpoint per task: put %task% in the path",
+    )
+    for t in tasks:
+        path = cfg.policy.checkpoint_for(t)
+        check(Path(path).is_dir(), "policy.checkpoint", f"no checkpoint at '{path}'")
+
+
+def arm_algo(shared: AlgoConfig, arm: ArmConfig) -> AlgoConfig:
+    """The algo config of one arm: its algo's config class, with ``shared``'s common fields.
+
+    Every field the arm's algo shares by name with ``shared`` (the run's ``algo``: budgets,
+    reset sigmas, fine-tuning steps, and e.g. ``action_noise`` between DART and filtered BC)
+    comes from ``shared``; the others keep their defaults; then the arm's ``overrides``.
+
+    Raises:
+        ValueError: an override names a field the arm's algo does not have, or a bad value.
+    """
+    from crest_train.algos import ALGOS
+
+    cls = ALGOS.get(arm.algo).config
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in arm.overrides:
+        check(key in names, f"arms.{arm.name}.overrides", f"{arm.algo} has no field '{key}'")
+    values = {f.name: getattr(shared, f.name) for f in dataclasses.fields(shared)}
+    values = {k: v for k, v in values.items() if k in names}
+    return cls(**{**values, **arm.overrides, "name": arm.algo, "resets": arm.resets})
+
+
+def arm_algos(cfg: Config) -> dict[str, AlgoConfig]:
+    """The run's chains: arm name -> its algo config; without ``arms``, one chain of ``algo``."""
+    if not cfg.arms:
+        twin = "_twin" if cfg.algo.resets == "initial_states" else ""
+        return {cfg.algo.name + twin: cfg.algo}
+    return {arm.name: arm_algo(cfg.algo, arm) for arm in cfg.arms}

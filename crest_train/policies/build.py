@@ -1,0 +1,37 @@
+"""Policies that are audited as they are, built from the ``policy`` config by the registry."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from crest_train.config import PolicyConfig
+
+REMOTE = ("remote", "openvla_oft_remote")
+"""Policies that act through a server at ``policy.url``."""
+
+
+def trainable(policy_type: str) -> bool:
+    """Whether BC and the stages can train a policy of this type (the LeRobot types)."""
+    from crest_train.policies import TRAINABLE
+
+    return policy_type in TRAINABLE
+
+
+def fixed_policy(p: PolicyConfig, envs: Callable[[], list], n_envs: int):
+    """``zero``, ``expert`` (bound to ``envs()``), or a remote client of ``p.url``.
+
+    Args:
+        p: the policy config.
+        envs: gives the in-process envs the audit steps (only ``expert`` reads them).
+        n_envs: rollouts stepped together (a remote client's batch).
+    """
+    from crest_train.policies import POLICIES
+
+    if p.type == "expert":
+        return POLICIES.make("expert", envs=envs())
+    if p.type in REMOTE:
+        kwargs = {"url": p.url, "instruction": p.instruction, "n_envs": n_envs}
+        if p.type == "openvla_oft_remote":
+            kwargs |= {"binarize_gripper": p.binarize_gripper, "send_obs": p.send_obs}
+        return POLICIES.make(p.type, **kwargs)
+    return POLICIES.make(p.type)
