@@ -187,9 +187,6 @@ class AuditConfig:
             f"must contain audit.auc_upper={self.auc_upper} for the AUC, got {list(self.sigmas)}",
         )
         check(self.n_seeds >= 1, "audit.n_seeds", f"must be >= 1, got {self.n_seeds}")
-        known_oracles = ["oracle_suffix", "oracle_tracking"]
-        for o in self.oracles:
-            check_name("audit.oracles", o, known_oracles)
         check(
             all(s > 0 for s in self.start_sigmas),
             "audit.start_sigmas",
@@ -205,7 +202,6 @@ class AuditConfig:
         )
         check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
         check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
-        check_name("audit.executor", self.executor, ["process", "ray", "serial"])
         check(self.n_workers >= 1, "audit.n_workers", f"must be >= 1, got {self.n_workers}")
         check(
             self.horizon_mode in ("remaining", "full"),
@@ -277,22 +273,7 @@ class AlgoConfig:
             "algo.finetune_steps",
             f"must be >= 1, got {self.finetune_steps}",
         )
-        check_choice("algo.resets", self.resets, RESETS)
-        check_choice("algo.expert", self.expert, ("scripted", "corrective"))
         check(self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}")
-
-
-RESETS = ("crest", "initial_states")
-"""Reset sources of a stage: verified mid-task train states, or the train demos' starts."""
-
-
-def check_choice(field_name: str, value: str, choices: tuple[str, ...]) -> None:
-    """A config error unless ``value`` is one of ``choices`` (the message lists them)."""
-    check(
-        value in choices,
-        field_name,
-        f"must be {', '.join(choices[:-1])} or {choices[-1]}, got '{value}'",
-    )
 
 
 def _positive(obj, name: str, prefix: str) -> None:
@@ -322,7 +303,6 @@ class ArmConfig:
     overrides: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        check_choice("arms.resets", self.resets, RESETS)
         if not self.name:
             self.name = self.algo + ("_twin" if self.resets == "initial_states" else "")
 

@@ -77,14 +77,21 @@ def _check_task(name: str) -> None:
 
 def _check_names(cfg: Config) -> None:
     from crest_train.algos import ALGOS
+    from crest_train.audit.auditor import ORACLES
+    from crest_train.audit.executor import EXECUTORS
     from crest_train.policies import POLICIES
     from crest_train.states.injection import CONSTRUCTIONS
+    from crest_train.states.labellers import LABELLERS
     from crest_train.states.perturbations import PERTURBATIONS
     from crest_train.states.reset_source import SIGMA_DISTS
+    from crest_train.states.verified import RESET_STATES
 
     check_name("policy", cfg.policy.type, POLICIES.known())
     check_name("audit.family", cfg.audit.family, PERTURBATIONS.known())
     check_name("audit.construction", cfg.audit.construction, sorted(CONSTRUCTIONS))
+    check_name("audit.executor", cfg.audit.executor, EXECUTORS.known())
+    for oracle in cfg.audit.oracles:
+        check_name("audit.oracles", oracle, sorted(ORACLES))
     check_name("algo", cfg.algo.name, ALGOS.known())
     own = ALGOS.get(cfg.algo.name).config
     check(
@@ -95,8 +102,11 @@ def _check_names(cfg: Config) -> None:
     )
     check_name("algo.reset_family", cfg.algo.reset_family, PERTURBATIONS.known())
     check_name("algo.reset_sigma_dist", cfg.algo.reset_sigma_dist, SIGMA_DISTS.known())
+    check_name("algo.resets", cfg.algo.resets, RESET_STATES.known())
+    check_name("algo.expert", cfg.algo.expert, LABELLERS.known())
     for arm in cfg.arms:
         check_name("arms", arm.algo, ALGOS.known())
+        check_name("arms.resets", arm.resets, RESET_STATES.known())
         arm_algo(cfg.algo, arm)  # its overrides name fields of its algo, with valid values
 
 

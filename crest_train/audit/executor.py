@@ -42,9 +42,10 @@ from crest_train.audit.rollout import (
     step_env,
 )
 from crest_train.envs.base import SimEnv, SimState
+from crest_train.registry import Registry
 
-EXECUTORS = ("serial", "process", "ray")
-"""Known executor names (``make_env_pool``)."""
+EXECUTORS: Registry = Registry("executor")
+"""Executor name -> ``pool(make_env, n_envs, n_workers, **kwargs)`` (``make_env_pool``)."""
 
 _POLL_S = 1.0
 """How often a waiting call checks that its worker is still alive, seconds."""
@@ -437,10 +438,13 @@ def make_env_pool(
     Raises:
         ValueError: unknown executor (the known ones are listed).
     """
-    if executor == "serial":
-        return SerialEnvPool(make_env, n_envs, **kwargs)
-    if executor == "process":
-        return EnvPool(make_env, n_envs, n_workers, **kwargs)
-    if executor == "ray":
-        return RayEnvPool(make_env, n_envs, n_workers, **kwargs)
-    raise ValueError(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
+    return EXECUTORS.make(executor, make_env, n_envs, n_workers, **kwargs)
+
+
+@EXECUTORS.register("serial")
+def _serial(make_env, n_envs: int, n_workers: int = 1, **kwargs: Any) -> EnvBackend:
+    return SerialEnvPool(make_env, n_envs, **kwargs)
+
+
+EXECUTORS.register("process", EnvPool)
+EXECUTORS.register("ray", RayEnvPool)

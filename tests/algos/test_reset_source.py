@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from crest_train.algos import ALGOS
-from crest_train.algos.base import StageContext
 from crest_train.algos.dart import DART, DartConfig
 from crest_train.config import AlgoConfig
 from crest_train.states.candidates import Candidate
@@ -282,25 +281,8 @@ def test_apply_restores_and_perturbs_deterministically(lift):
 
 
 @pytest.fixture(scope="module")
-def ctx():
-    from crest_train.datasets.generate import bc_arrays, generate_demos
-    from crest_train.envs import ENV_STATE_KEY, STATE_KEY
-    from crest_train.states.verified import verified_set
-    from crest_train.tasks import make_env, make_expert
-
-    demos = generate_demos(
-        lambda: make_env("lift"), make_expert("lift"), 2, seed=11, progress=False
-    )
-    _, _, resets = verified_set(make_env("lift"), demos, [0.5, 0.75], 10, progress=False)
-    return StageContext(
-        policy=None,
-        resets=resets,
-        make_env=lambda: make_env("lift"),
-        expert=make_expert("lift"),
-        demo_data=bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY)),
-        seed=5,
-        progress=False,
-    )
+def ctx(lift_context):
+    return lift_context(2, 11, 5)[0]
 
 
 class OldDART(DART):

@@ -20,6 +20,7 @@ from crest_train.plugins import register_configs, task_names
 from crest_train.plugins import validated as to_config
 from crest_train.states.ids import row_task, state_task
 from crest_train.tasks import SUITES, task_for_env_args
+from tests import runs
 
 CONF = Path(crest_train.__file__).parent / "conf"
 register_configs()
@@ -96,18 +97,11 @@ def test_smoke_run_on_a_libero_task(tmp_path):
         "CREST_TRAIN_CACHE": str(tmp_path / "cache"),
     }
     tiny = [
-        "+experiment=smoke",
+        *runs.TINY,
         f"task={TASK}",
-        "demos.n_train=3",
-        "demos.n_audit=1",
-        "audit.phases=[0.75]",
         "audit.official_starts=1",
-        "audit.n_envs=2",
         "audit.oracles=[oracle_suffix]",
-        "policy.bc_steps=50",
         "algo.n_episodes=2",
-        "algo.finetune_steps=20",
-        "progress=false",
     ]
     cmd = [sys.executable, "-m", "crest_train", *tiny, f"hydra.run.dir={run_dir}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
