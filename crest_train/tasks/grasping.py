@@ -11,7 +11,7 @@ hook and the release hysteresis. World frame, metres, radians.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -86,6 +86,21 @@ class GraspParams:
     keep_tol: float = 0.025
     grasp_closed: float = 0.6
     reopen_steps: int = 6
+
+
+@dataclass
+class GraspingParams:
+    """The gains and grasp every grasping expert's params start with (metres, radians).
+
+    Attributes:
+        pos_gain: action per metre of position error (1.0 action = 0.05 m goal offset).
+        rot_gain: action per radian of orientation error (1.0 action = 0.5 rad).
+        grasp: top-down grasp geometry and tolerances of the object.
+    """
+
+    pos_gain: float = 15.0
+    rot_gain: float = 3.0
+    grasp: GraspParams = field(default_factory=GraspParams)
 
 
 Plan = tuple[str, np.ndarray, float]

@@ -9,14 +9,14 @@ Arm commands are proportional to the end-effector error, clipped to [-1, 1].
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from crest_train.envs.spec import TaskSpec
 from crest_train.tasks.base import robosuite_task
 from crest_train.tasks.control import CLOSE, Target, box_down_mat
-from crest_train.tasks.grasping import GraspingExpert, GraspParams, grip_view
+from crest_train.tasks.grasping import GraspingExpert, GraspingParams, grip_view
 
 SPEC = TaskSpec(
     name="lift",
@@ -29,19 +29,14 @@ SPEC = TaskSpec(
 
 
 @dataclass
-class LiftExpertParams:
-    """Gains and geometry of the lift expert (metres, radians).
+class LiftExpertParams(GraspingParams):
+    """Gains (``GraspingParams``) and geometry of the lift expert (metres, radians).
 
     Attributes:
-        pos_gain: action per metre of position error (1.0 action = 0.05 m goal offset).
-        rot_gain: action per radian of orientation error (1.0 action = 0.5 rad).
         grasp: top-down grasp geometry and tolerances of the cube.
         lift_height: grip-site target height above the table top while lifting.
     """
 
-    pos_gain: float = 15.0
-    rot_gain: float = 3.0
-    grasp: GraspParams = field(default_factory=GraspParams)
     lift_height: float = 0.14
 
 

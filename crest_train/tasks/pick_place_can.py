@@ -12,7 +12,7 @@ towards the robot (still well inside the quadrant, whose half sizes are ~10 x 12
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from crest_train.tasks.base import robosuite_task
 from crest_train.tasks.control import OPEN, Target, box_down_mat
 from crest_train.tasks.grasping import (
     GraspingExpert,
-    GraspParams,
+    GraspingParams,
     GripView,
     Plan,
     carry_to,
@@ -44,12 +44,10 @@ CAN_HALF_HEIGHT = 0.04
 
 
 @dataclass
-class PickPlaceCanExpertParams:
-    """Gains and geometry of the pick-place-can expert (metres, radians).
+class PickPlaceCanExpertParams(GraspingParams):
+    """Gains (``GraspingParams``) and geometry of the pick-place-can expert (metres, radians).
 
     Attributes:
-        pos_gain: action per metre of position error (1.0 action = 0.05 m goal offset).
-        rot_gain: action per radian of orientation error (1.0 action = 0.5 rad).
         grasp: top-down grasp geometry of the can (grip site at the can's centre).
         goal_shift: (dx, dy) from the quadrant centre to the place goal.
         travel_z: can-centre height while travelling between bins.
@@ -58,9 +56,6 @@ class PickPlaceCanExpertParams:
         retreat_z: grip-site height above the can centre after letting go.
     """
 
-    pos_gain: float = 15.0
-    rot_gain: float = 3.0
-    grasp: GraspParams = field(default_factory=GraspParams)
     goal_shift: tuple[float, float] = (-0.03, -0.04)
     travel_z: float = 1.0
     drop: float = 0.02

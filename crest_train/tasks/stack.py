@@ -8,7 +8,7 @@ open, descend, close, re-open after a miss). A cube that slips is simply grasped
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from crest_train.tasks.base import robosuite_task
 from crest_train.tasks.control import OPEN, Target, box_down_mat
 from crest_train.tasks.grasping import (
     GraspingExpert,
-    GraspParams,
+    GraspingParams,
     GripView,
     Plan,
     carry_to,
@@ -46,12 +46,10 @@ CUBE_A_HALF, CUBE_B_HALF = 0.02, 0.025
 
 
 @dataclass
-class StackExpertParams:
-    """Gains and geometry of the stack expert (metres, radians).
+class StackExpertParams(GraspingParams):
+    """Gains (``GraspingParams``) and geometry of the stack expert (metres, radians).
 
     Attributes:
-        pos_gain: action per metre of position error (1.0 action = 0.05 m goal offset).
-        rot_gain: action per radian of orientation error (1.0 action = 0.5 rad).
         grasp: top-down grasp geometry of cubeA.
         clearance: height of cubeA's bottom above cubeB's top while travelling.
         place_gap: cubeA's bottom above cubeB's top when lowering ends.
@@ -59,9 +57,6 @@ class StackExpertParams:
         release_dz: cubeA's bottom within this of cubeB's top -> open.
     """
 
-    pos_gain: float = 15.0
-    rot_gain: float = 3.0
-    grasp: GraspParams = field(default_factory=GraspParams)
     clearance: float = 0.04
     place_gap: float = 0.003
     place_xy_tol: float = 0.012
