@@ -170,12 +170,10 @@ def test_worker_that_cannot_build_its_envs_reports_why():
 
 def test_make_env_pool_names():
     assert EXECUTORS.known() == ["process", "ray", "serial"]
-    with pytest.raises(ValueError, match="unknown executor 'cluster'; known: process, ray, serial"):
-        make_env_pool("cluster", _FakeEnv, 2)
     pool = make_env_pool("serial", _FakeEnv, 2, 4)
     assert isinstance(pool, SerialEnvPool) and len(pool) == 2
     pool.close()
-    with pytest.raises(ValueError, match="unknown executor 'dask'; known: serial, process, ray"):
+    with pytest.raises(ValueError, match="unknown executor 'dask'; known: process, ray, serial"):
         make_env_pool("dask", _FakeEnv, 2)
 
 
