@@ -43,10 +43,27 @@ class TaskConfig:
     """Step robosuite through ``envs.fast_step`` (MuJoCo's split step around the controller,
     no redundant forward passes): bitwise the stock result in about half the time. False runs
     robosuite's own substep loop (the stock path)."""
+    cameras: list[str] | None = None
+    """Cameras rendered into every observation as ``observation.images.<camera>``
+    (``agentview``, ``wrist``, or a robosuite camera name). None (the default): those the policy
+    reads (a checkpoint's image features under its ``policy.obs_convention``; an
+    ``openvla_oft_remote`` policy: agentview and wrist), else none. ``[]``: none. Demos,
+    audits and every stage render the same cameras."""
+    image_size: int | None = None
+    """Side of the square camera images, pixels. None: the observation convention's (256 for
+    ``lerobot_libero``, 224 for ``openvla_oft``, a checkpoint's image shape), else 128."""
 
     def __post_init__(self) -> None:
         check(bool(self.name), "task", "must name a task or a suite")
         check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
+        check(
+            self.image_size is None or self.image_size > 0,
+            "task.image_size",
+            f"must be > 0 pixels, got {self.image_size}",
+        )
+        if self.cameras is not None:
+            cams = list(self.cameras)
+            check(len(set(cams)) == len(cams), "task.cameras", f"repeated camera in {cams}")
 
 
 @dataclass
@@ -102,6 +119,12 @@ class PolicyConfig:
     """openvla_oft_remote: also send the ``observation.*`` arrays the OpenVLA-OFT body lacks
     (e.g. ``observation.environment_state``) for our server in ``--convention libero``; a real
     OpenVLA-OFT server ignores them."""
+    obs_convention: str = "auto"
+    """How env observations are shown to the policy: ``crest`` (our keys: 9-D state, env state,
+    ``observation.images.<camera>`` top row first), ``lerobot_libero`` (LeRobot's LIBERO env:
+    ``observation.images.image`` / ``image2``, 180-degree turned, 8-D state) or ``openvla_oft``
+    (OFT's LIBERO eval). ``auto``: read off a checkpoint's ``input_features`` where unambiguous,
+    ``openvla_oft`` for ``openvla_oft_remote``, else ``crest``."""
 
     def __post_init__(self) -> None:
         from pathlib import Path
@@ -248,6 +271,11 @@ class AlgoConfig:
     label_budget: int = 0
     """Expert labels a stage may collect (0: ``n_episodes`` decides); equal budgets make
     algos comparable."""
+    finetune: str = "inprocess"
+    """``inprocess``: the stage trains the policy here. ``external`` (a policy we cannot train
+    in-process: OpenVLA-OFT behind its server, any remote policy): the stage collects its data,
+    exports it (LIBERO-format HDF5 and a LeRobotDataset) and stops with the next commands; the
+    fine-tuned server is re-audited by a later run with ``policy.url`` of the new server."""
 
     def __post_init__(self) -> None:
         check(self.n_episodes >= 1, "algo.n_episodes", f"must be >= 1, got {self.n_episodes}")
@@ -274,6 +302,11 @@ class AlgoConfig:
             f"must be >= 1, got {self.finetune_steps}",
         )
         check(self.label_budget >= 0, "algo.label_budget", f"must be >= 0, got {self.label_budget}")
+        check(
+            self.finetune in ("inprocess", "external"),
+            "algo.finetune",
+            f"must be inprocess or external, got '{self.finetune}'",
+        )
 
 
 def _positive(obj, name: str, prefix: str) -> None:
