@@ -22,7 +22,7 @@ import functools
 import gc
 import json
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +30,7 @@ import numpy as np
 from crest_train.config import Config
 from crest_train.plugins import arm_algos, task_names
 from crest_train.provenance import code_version, config_hash, save_config
-from crest_train.taskrun import TaskRun, make_task_env
+from crest_train.taskrun import TaskRun, images_off, make_task_env, task_view
 
 
 class Runner:
@@ -43,13 +43,29 @@ class Runner:
         self.common = {"code_version": code_version(), "config_hash": config_hash(cfg)}
         names = task_names(cfg)
         self.tasks = {
-            t: TaskRun(
-                t,
-                self.run_dir if len(names) == 1 else self.run_dir / "tasks" / t,
-                functools.partial(make_task_env, t, cfg.task.horizon, cfg.task.fast_step),
-            )
+            t: self._task_run(t, self.run_dir if len(names) == 1 else self.run_dir / "tasks" / t)
             for t in names
         }
+        self.info["views"] = {t: asdict(tr.view) for t, tr in self.tasks.items()}
+
+    def _task_run(self, task: str, task_dir: Path) -> TaskRun:
+        """A task's part of the run: its view, its env factories (the demo file's env if any)."""
+        cfg = self.cfg
+        view = task_view(cfg, task)
+        env = functools.partial(
+            make_task_env,
+            task,
+            view.horizon,
+            cfg.task.fast_step,
+            demo_file=cfg.demos.path,
+        )
+        return TaskRun(
+            task,
+            task_dir,
+            functools.partial(env, cameras=view.cameras, image_size=view.image_size),
+            view=view,
+            make_state_env=env,
+        )
 
     def run(self) -> dict:
         """The whole loop; returns the metrics written to metrics.json."""
@@ -63,11 +79,15 @@ class Runner:
             # robosuite's MjSim.free runs gc.collect() on every model recompile (a restore of
             # another demo's model): freezing the long-lived setup objects makes that ~3x cheaper
             gc.freeze()
-            self.oracle()
             policies = self.base_policies()
+            self.oracle()
             if self.cfg.audit.policy_reached:
                 self.policy_reached(policies)
-            self._timed("0_base", lambda: self.audit("0_base", policies), t0)
+            first = self.cfg.audit_stage
+            if first != "0_base":  # a re-audit of a policy fine-tuned elsewhere
+                self.info.setdefault("parents", {})[first] = self.cfg.audit_parent
+                self.info.setdefault("arms", {})[first] = first.split("_", 1)[-1]
+            self._timed(first, lambda: self.audit(first, policies), t0)
             self.run_arms(policies)
         finally:
             for tr in self.tasks.values():
@@ -81,6 +101,8 @@ class Runner:
         from crest_train.audit.rows import RowWriter
         from crest_train.states.candidates import subset_hash
 
+        for tr in self.tasks.values():
+            tr.check_view()
         for tr in self.tasks.values():
             tr.dir.mkdir(parents=True, exist_ok=True)
             tr.prepare(self.cfg, self.progress)
@@ -101,6 +123,11 @@ class Runner:
             construction=a.construction,
             audit={"auc_upper": a.auc_upper, "clean_tol": a.clean_tol},
         )
+        replay = {t: tr.replay for t, tr in self.tasks.items() if tr.replay}
+        if replay:
+            self.info["demo_replay"] = {
+                t: {k: v for k, v in r.items() if k != "per_demo"} for t, r in replay.items()
+            }
         entries = [e for tr in self.tasks.values() for e in tr.entries]
         (self.run_dir / "verified.json").write_text(json.dumps(entries, indent=1))
 
@@ -118,8 +145,11 @@ class Runner:
 
         for tr in self.tasks.values():
             demos = {d.name: d for d in tr.audit_demos}
-            for kind in self.cfg.audit.oracles:
-                run_oracle(tr.env0, tr.plan, demos, self.writer, self.common, kind, self.progress)
+            with images_off(tr.env0):  # experts act: no images needed
+                for kind in self.cfg.audit.oracles:
+                    run_oracle(
+                        tr.env0, tr.plan, demos, self.writer, self.common, kind, self.progress
+                    )
             self._done_with(tr)
 
     def base_policies(self) -> dict:
@@ -129,8 +159,16 @@ class Runner:
         out = {}
         for t, tr in self.tasks.items():
             out[t] = base_policy(
-                self.cfg, t, tr.train_demos, tr.dir, lambda tr=tr: tr.envs, self.progress
+                self.cfg,
+                t,
+                tr.train_demos,
+                tr.dir,
+                lambda tr=tr: tr.envs,
+                self.progress,
+                view=tr.view,
+                instruction=tr.instruction(),
             )
+            tr.probe(out[t])
             record = tr.dir / "checkpoints" / "0_base.train.json"
             if record.exists() and not self.cfg.policy.checkpoint:
                 self.info.setdefault("base_training", {})[t] = json.loads(record.read_text())
@@ -150,7 +188,7 @@ class Runner:
         """
         from crest_train.audit.auditor import run_and_record, stage_jobs
 
-        a, base = self.cfg.audit, not self.info["stages"]
+        a, base = self.cfg.audit, not self.info["stages"] and stage == "0_base"
         for t, tr in self.tasks.items():
             env0, pid = tr.env0, policies[t].policy_id
             jobs = stage_jobs(
@@ -175,6 +213,8 @@ class Runner:
             for i in range(1, self.cfg.stages + 1):
                 ts = time.time()
                 name, policies = self.stage(i, policies, arm, algo, parent)
+                if policies is None:  # algo.finetune=external: fine-tuned elsewhere
+                    break
                 self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
                 parent = name
 
@@ -192,6 +232,11 @@ class Runner:
                 "budget": _sum_budgets([b["budget"] for b in budgets.values()]),
                 "per_task": budgets,
             }
+        if any(p is None for p in out.values()):
+            external = {t: b["info"].get("external", {}) for t, b in budgets.items() if b}
+            self.info.setdefault("external", {})[name] = external
+            _print_external(name, external)
+            return name, None
         return name, out
 
     def _stage_task(self, tr: TaskRun, i: int, arm: str, algo, policy, parent: str):
@@ -202,17 +247,33 @@ class Runner:
 
         ckpt = tr.dir / "checkpoints" / f"{i}_{arm}"
         budget_path = ckpt.with_suffix(".budget.json")
+        external = algo.finetune == "external"
         if ckpt.exists():
             policy = load_policy(str(ckpt))
+        elif external and budget_path.exists():  # collected and exported by an earlier run
+            policy = None
         else:
             ctx = stage_context(
-                tr, algo, policy, self.cfg.seed, i, arm, self.writer.path, parent, self.progress
+                tr,
+                algo,
+                policy,
+                self.cfg.seed,
+                i,
+                arm,
+                self.writer.path,
+                parent,
+                self.progress,
+                run_dir=self.run_dir,
+                command=self.command,
             )
             result = ALGOS.make(algo.name, algo).train(ctx)
             policy = result.policy
-            policy.save(ckpt)
+            if policy is not None:
+                policy.save(ckpt)
             if result.data:
+                ckpt.parent.mkdir(parents=True, exist_ok=True)
                 np.savez(ckpt.with_suffix(".data.npz"), **result.data)
+            budget_path.parent.mkdir(parents=True, exist_ok=True)
             budget_path.write_text(json.dumps({"budget": result.budget, "info": result.info}))
         budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
         return policy, budget
@@ -220,6 +281,16 @@ class Runner:
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()
         self.info["stage_times_s"][name] = time.time() - t0
+
+
+def _print_external(stage: str, external: dict) -> None:
+    """Tell the user where a stage's exported data went and what to run next."""
+    print(f"stage {stage}: algo.finetune=external; the collected data is exported:")
+    for task, ext in external.items():
+        for fmt, path in ext.get("exports", {}).items():
+            print(f"  {task} {fmt}: {path}")
+        for command in ext.get("next", []):
+            print(f"  next: {command}")
 
 
 def _sum_budgets(budgets: list[dict]) -> dict:

@@ -50,8 +50,9 @@ class TaskConfig:
     ``openvla_oft_remote`` policy: agentview and wrist), else none. ``[]``: none. Demos,
     audits and every stage render the same cameras."""
     image_size: int | None = None
-    """Side of the square camera images, pixels. None: the observation convention's (256 for
-    ``lerobot_libero``, 224 for ``openvla_oft``, a checkpoint's image shape), else 128."""
+    """Side of the square camera images, pixels. None: a checkpoint's image shape, else the
+    observation convention's (256 for ``lerobot_libero`` and ``openvla_oft``: what their LIBERO
+    evals render; OFT's server resizes to 224), else 128."""
 
     def __post_init__(self) -> None:
         check(bool(self.name), "task", "must name a task or a suite")
@@ -374,9 +375,22 @@ class Config:
     seed: int = 0
     progress: bool = True
     name: str = "run"
+    audit_stage: str = "0_base"
+    """The stage an audit-only run's rows are written as. ``1_<arm>`` re-audits a policy
+    fine-tuned elsewhere (``algo.finetune=external``; ``policy.url`` of its new server) as that
+    stage of the run it came from: with the same demos, audit and seed settings it audits the
+    same matched states at the same noise seeds, and ``python -m crest_train.compare <base run>
+    <this run>`` puts it beside that run's base."""
+    audit_parent: str = "0_base"
+    """The stage ``audit_stage`` was fine-tuned from (the comparison's gain is against it)."""
 
     def __post_init__(self) -> None:
         check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+        check(
+            self.audit_stage == "0_base" or self.stages == 0,
+            "audit_stage",
+            f"'{self.audit_stage}' names a re-audit: use it with stages=0",
+        )
         names = [arm.name for arm in self.arms]
         check(len(set(names)) == len(names), "arms", f"repeated arm in {names}")
         check(

@@ -52,10 +52,12 @@ def check_plugins(cfg: Config) -> None:
         f"one demo file cannot serve the suite '{cfg.task.name}'; pick one task",
     )
     _check_checkpoints(cfg, tasks)
+    external = cfg.algo.finetune == "external"
     check(
-        cfg.stages == 0 or trainable(cfg.policy.type),
+        cfg.stages == 0 or trainable(cfg.policy.type) or external,
         "stages",
-        f"policy '{cfg.policy.type}' cannot be trained; use stages=0 (audit only)",
+        f"policy '{cfg.policy.type}' cannot be trained here; use stages=0 (audit only) or "
+        "algo.finetune=external (collect and export the stage's data)",
     )
     check(
         not cfg.arms or trainable(cfg.policy.type),
@@ -87,6 +89,10 @@ def _check_names(cfg: Config) -> None:
     from crest_train.states.verified import RESET_STATES
 
     check_name("policy", cfg.policy.type, POLICIES.known())
+    if cfg.policy.obs_convention != "auto":
+        from crest_train.policies.conventions import CONVENTIONS
+
+        check_name("policy.obs_convention", cfg.policy.obs_convention, CONVENTIONS.known())
     check_name("audit.family", cfg.audit.family, PERTURBATIONS.known())
     check_name("audit.construction", cfg.audit.construction, sorted(CONSTRUCTIONS))
     check_name("audit.executor", cfg.audit.executor, EXECUTORS.known())

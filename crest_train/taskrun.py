@@ -8,20 +8,113 @@ a step; the parts themselves are built by the rooms that own them (``datasets.pr
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from crest_train.config import AuditConfig, Config
 
+DEFAULT_IMAGE_SIZE = 128
+"""Side of camera images (pixels) when neither the config nor the convention sets one."""
 
-def make_task_env(task: str, horizon: int, fast_step: bool = True):
-    """A fresh env of the task (module-level so it pickles for worker processes)."""
-    from crest_train.tasks import make_env
 
-    env = make_env(task, **({} if fast_step else {"fast_step": False}))
+def make_task_env(
+    task: str,
+    horizon: int,
+    fast_step: bool = True,
+    cameras: tuple[str, ...] = (),
+    image_size: int = DEFAULT_IMAGE_SIZE,
+    demo_file: str | None = None,
+):
+    """A fresh env of the task (module-level so it pickles for worker processes).
+
+    Args:
+        task: the task name.
+        horizon: episode length in control steps (0: the task's, or the demo file's, default).
+        fast_step: step through ``envs.fast_step`` (bitwise the stock loop).
+        cameras: cameras rendered into every observation (empty: state only).
+        image_size: side of the square camera images, pixels.
+        demo_file: a user's demo file: the env is the one the file records (its controller
+            config, robots, control frequency), not the task's default.
+    """
+    kwargs: dict = {} if fast_step else {"fast_step": False}
+    if cameras:
+        kwargs |= {"cameras": tuple(cameras), "camera_size": int(image_size)}
+    try:
+        if demo_file:
+            from crest_train.datasets.prepare import make_file_env
+
+            env = make_file_env(demo_file, **kwargs)
+        else:
+            from crest_train.tasks import make_env
+
+            env = make_env(task, **kwargs)
+    except ValueError as exc:
+        if not cameras or "camera" not in str(exc):
+            raise
+        from crest_train.errors import InputError
+
+        raise InputError(f"task.cameras: {str(exc).splitlines()[0]}") from None
     if horizon:
         env.horizon = horizon
     return env
+
+
+@dataclass(frozen=True)
+class View:
+    """What the policy of a task sees: its observation convention and the rendered cameras.
+
+    Attributes:
+        convention: the observation convention (``policies.conventions``: ``crest``,
+            ``lerobot_libero``, ``openvla_oft``).
+        cameras: cameras rendered into every observation (empty: state only).
+        image_size: side of the square images, pixels.
+        horizon: the episode length the convention sets for the task (0: the task's own).
+        detected: whether the convention was read off a checkpoint's input features.
+    """
+
+    convention: str = "crest"
+    cameras: tuple[str, ...] = ()
+    image_size: int = DEFAULT_IMAGE_SIZE
+    horizon: int = 0
+    detected: bool = False
+
+
+def task_view(cfg: Config, task: str) -> View:
+    """The convention, cameras and image size a run shows the policy of ``task``.
+
+    ``policy.obs_convention=auto``: a checkpoint's input features decide (``crest`` when they
+    match ours), ``openvla_oft`` for ``openvla_oft_remote``, else ``crest``. ``task.cameras``
+    None: the cameras the policy reads (a checkpoint's image features; OFT: agentview and
+    wrist). ``task.image_size`` None: the checkpoint's image size, else the convention's.
+
+    Raises:
+        InputError: a checkpoint whose input features match no convention (names the feature).
+    """
+    from crest_train.policies import conventions
+
+    p, t = cfg.policy, cfg.task
+    features = None
+    if p.checkpoint:
+        features = conventions.checkpoint_input_features(p.checkpoint_for(task))
+    name, detected = p.obs_convention, False
+    if name == "auto":
+        found = None if features is None else conventions.detect(features, p.checkpoint_for(task))
+        if found is not None:
+            name, detected = found, True
+        elif p.checkpoint:
+            name = "crest"
+        else:
+            name = "openvla_oft" if p.type == "openvla_oft_remote" else "crest"
+    convention = conventions.CONVENTIONS.get(name)
+    cameras, size = conventions.cameras_and_size(name, features)
+    if p.type == "openvla_oft_remote" and not cameras:
+        cameras = ("agentview", "wrist")
+    if t.cameras is not None:
+        cameras = tuple(t.cameras)
+    size = t.image_size or size or convention.image_size or DEFAULT_IMAGE_SIZE
+    horizon = t.horizon or convention.step_limit(task)
+    return View(name, tuple(cameras), int(size), int(horizon), detected)
 
 
 @dataclass
@@ -38,6 +131,11 @@ class TaskRun:
     dir: Path
     make_env: object
     n_envs: int = 1
+    view: View = field(default_factory=View)
+    """What the policy sees (convention, cameras); the envs render ``view.cameras``."""
+    make_state_env: object = None
+    """Builds the same env without cameras (demo preparation: the expert reads no images);
+    None: ``make_env``."""
     train_demos: list = field(default_factory=list)
     audit_demos: list = field(default_factory=list)
     plan: object = None
@@ -46,6 +144,9 @@ class TaskRun:
     counts: dict = field(default_factory=dict)
     entries: list = field(default_factory=list)
     reached: object = None
+    replay: dict = field(default_factory=dict)
+    """A user's demo file replayed before the split (``datasets.prepare.replay_check``'s
+    summary: demos, succeeded, excluded, max deviation); empty for our own demos."""
     pool: object = None
     """The audit's env pool (``audit.executor`` other than serial), built on first use."""
     _envs: list = field(default_factory=list)
@@ -76,6 +177,34 @@ class TaskRun:
             self.pool = make_env_pool(a.executor, self.make_env, a.n_envs, a.n_workers, **kw)
         return self.pool
 
+    def check_view(self) -> None:
+        """Build the first env now: a camera the task lacks stops before any rollout.
+
+        Raises:
+            InputError: ``task.cameras: unknown camera(s) ...``.
+        """
+        _ = self.env0
+
+    def probe(self, policy) -> None:
+        """A policy that can check its server (``probe``) asks it once, before any rollout.
+
+        Raises:
+            InputError: the answer has the wrong shape (the remote client names url and field).
+        """
+        probe = getattr(policy, "probe", None)
+        if probe is None:
+            return
+        from crest_train.audit.rollout import stack_obs
+
+        start = self.starts[0][1] if self.starts else self.plan.states[0].state
+        probe(stack_obs([self.env0.restore(start)]))
+
+    def instruction(self) -> str:
+        """The task's language instruction (LIBERO's from its BDDL, else the task plugin's)."""
+        from crest_train.tasks import TASKS
+
+        return getattr(self.env0, "language", "") or TASKS.get(self.task).instruction
+
     def release(self) -> None:
         """Close the envs and the pool; the next use builds them again."""
         for env in self._envs:
@@ -103,23 +232,31 @@ class TaskRun:
 
         a = cfg.audit
         self.train_demos, self.audit_demos = prepare_demos(
-            cfg.demos, self.task, self.make_env, self.dir, cfg.task.horizon, progress
+            cfg.demos,
+            self.task,
+            self.make_state_env or self.make_env,
+            self.dir,
+            self.view.horizon,
+            progress,
+            replay=self.replay,
         )
         self.n_envs = a.n_envs
         env0 = self.env0
-        cands, verdicts, kept = verified_set(
-            env0, self.audit_demos, a.phases, a.zero_steps, progress, a.construction
-        )
-        if cfg.stages:  # the train split's verified states are the stages' reset states
-            _, _, self.resets = verified_set(
-                env0, self.train_demos, a.phases, a.zero_steps, progress
+        with images_off(env0):  # the expert verifies: no policy reads these observations
+            cands, verdicts, kept = verified_set(
+                env0, self.audit_demos, a.phases, a.zero_steps, progress, a.construction
             )
+            if cfg.stages:  # the train split's verified states are the stages' reset states
+                _, _, self.resets = verified_set(
+                    env0, self.train_demos, a.phases, a.zero_steps, progress
+                )
         if not kept:
             raise RuntimeError(f"{self.task}: no audit candidate passed the validity filter")
         if cfg.stages and not self.resets:
             raise RuntimeError(f"{self.task}: no train candidate passed the validity filter")
         self.plan = _plan(a, kept, env0.horizon)
-        self.starts = official_starts(env0, a.official_starts, a.official_seed)
+        with images_off(env0):
+            self.starts = official_starts(env0, a.official_starts, a.official_seed)
         self.counts = {**verdict_counts(verdicts), "train_verified": len(self.resets)}
         self.entries = verdict_entries(env0, cands, verdicts)
 
@@ -142,6 +279,24 @@ class TaskRun:
         ]
         (self.dir / "policy_reached.json").write_text(json.dumps(entries, indent=1))
         return {**verdict_counts(verdicts), "verifier": verifier.policy_id}
+
+
+@contextmanager
+def images_off(env):
+    """Render no cameras in ``env``'s observations inside the block (the physics is the same).
+
+    For steps no policy reads (verification, oracles, official-start snapshots): a render costs
+    ~70 ms per camera per step on a CPU box.
+    """
+    cameras = getattr(env, "cameras", ())
+    if not cameras:
+        yield env
+        return
+    env.cameras = ()
+    try:
+        yield env
+    finally:
+        env.cameras = cameras
 
 
 def _plan(a: AuditConfig, kept: list, task_horizon: int):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +34,8 @@ class StageContext:
         fragility: ``"task/phase"`` -> failure rate (in [0, 1]) of the parent stage's audit at
             sigma > 0 (``reset_source.fragility_from_rows``), for ``algo.fragility_weighted``
             resets; the app fills it; None when not asked for.
+        train_demos, instruction, out_dir, stage_name, run_dir, command: what an external
+            stage (``algo.finetune=external``) exports and the next commands it prints.
     """
 
     policy: object
@@ -45,6 +48,16 @@ class StageContext:
     round: int = 1
     previous: dict[str, np.ndarray] | None = None
     fragility: dict[str, float] | None = None
+    train_demos: list = field(default_factory=list)
+    """The train split's demos (``algo.finetune=external`` exports them with the new data)."""
+    instruction: str = ""
+    """The task's language instruction (written into the exports)."""
+    out_dir: Path | None = None
+    """Where an external stage writes its exports (``checkpoints/<stage>.external``)."""
+    stage_name: str = ""
+    run_dir: Path | None = None
+    command: str = ""
+    """The run's command line (an external stage's re-audit command is built from it)."""
 
 
 @dataclass
@@ -77,7 +90,17 @@ class Stage:
         raise NotImplementedError
 
     def train(self, ctx: StageContext) -> StageResult:
-        """Collect, aggregate with the demos, fine-tune; returns the new policy and budget."""
+        """Collect, aggregate with the demos, fine-tune; returns the new policy and budget.
+
+        With ``algo.finetune=external`` the stage collects, exports the data and returns
+        ``StageResult(policy=None, info={"external": ...})`` instead of fine-tuning
+        (``algos.external.train_external``).
+        """
+        if getattr(self.cfg, "finetune", "inprocess") == "external":
+            from crest_train.algos.external import train_external
+
+            budget, info, new = train_external(self, ctx)
+            return StageResult(None, budget, info, new)
         from crest_train.datasets.generate import concat_bc
         from crest_train.policies.bc import train_bc
 
@@ -119,6 +142,8 @@ def stage_context(
     rows_path=None,
     parent: str = "0_base",
     progress: bool = True,
+    run_dir=None,
+    command: str = "",
 ) -> StageContext:
     """What round ``i`` of ``arm`` may use on one task of a run.
 
@@ -133,6 +158,8 @@ def stage_context(
         rows_path: the run's rows, read for ``algo.fragility_weighted`` (parent's audit).
         parent: the stage whose audit gives the fragility weights.
         progress: show progress bars.
+        run_dir: the run directory (external stages).
+        command: the run's command line (an external stage builds its re-audit from it).
     """
     from crest_train.datasets.generate import bc_arrays
     from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
@@ -149,6 +176,12 @@ def stage_context(
         progress=progress,
         round=i,
         previous=previous_data(run.dir / "checkpoints", i, arm),
+        train_demos=list(run.train_demos),
+        instruction=run.instruction() if hasattr(run, "instruction") else "",
+        out_dir=run.dir / "checkpoints" / f"{i}_{arm}.external",
+        stage_name=f"{i}_{arm}",
+        run_dir=run_dir,
+        command=command,
     )
     if algo.fragility_weighted:
         ctx.fragility = task_fragility(rows_path, run.task, parent)

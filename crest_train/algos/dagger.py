@@ -14,6 +14,7 @@ import numpy as np
 
 from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
+from crest_train.audit.rollout import stack_obs
 from crest_train.config import AlgoConfig, check
 
 
@@ -63,6 +64,6 @@ class DAgger(ResetStage):
     def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
         """Label = expert; executed = expert with probability beta, else the learner."""
         label = np.asarray(ctx.expert.action(env), dtype=np.float64)
-        learner = ctx.policy.act({k: np.asarray(v, np.float32)[None] for k, v in obs.items()})[0]
+        learner = ctx.policy.act(stack_obs([obs]))[0]
         use_expert = rng.random() < self._beta
         return (label if use_expert else np.asarray(learner, np.float64)), label

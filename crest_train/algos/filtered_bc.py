@@ -14,6 +14,7 @@ import numpy as np
 
 from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
+from crest_train.audit.rollout import stack_obs
 from crest_train.config import AlgoConfig, non_negative
 
 
@@ -45,7 +46,7 @@ class FilteredBC(ResetStage):
 
     def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
         """The policy's action (+ exploration noise on the arm dims), recorded as executed."""
-        a = ctx.policy.act({k: np.asarray(v, np.float32)[None] for k, v in obs.items()})[0]
+        a = ctx.policy.act(stack_obs([obs]))[0]
         executed = np.asarray(a, np.float64).copy()
         if self.cfg.action_noise:
             executed[:-1] += rng.normal(0.0, self.cfg.action_noise, size=executed.size - 1)

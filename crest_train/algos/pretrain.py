@@ -49,7 +49,16 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
     return policy
 
 
-def base_policy(cfg: Config, task: str, train_demos, task_dir: Path, envs, progress: bool):
+def base_policy(
+    cfg: Config,
+    task: str,
+    train_demos,
+    task_dir: Path,
+    envs,
+    progress: bool,
+    view=None,
+    instruction: str = "",
+):
     """A task's stage-0 policy.
 
     ``policy.checkpoint`` (a saved directory, ours or LeRobot's) is loaded; a LeRobot type is
@@ -63,13 +72,21 @@ def base_policy(cfg: Config, task: str, train_demos, task_dir: Path, envs, progr
         task_dir: the task's run dir (``checkpoints/0_base`` lives there).
         envs: a callable giving the task's in-process envs (the ``expert`` policy acts in them).
         progress: show progress bars.
+        view: what the policy sees (``taskrun.View``); a checkpoint of another observation
+            convention is wrapped in ``policies.conventions.ConventionPolicy``.
+        instruction: the task's language, sent by remote policies unless
+            ``policy.instruction`` is given.
     """
     from crest_train.policies import load_policy
     from crest_train.policies.build import fixed_policy, trainable
 
     p = cfg.policy
+    convention = view.convention if view is not None else "crest"
     if p.checkpoint:
-        return load_policy(p.checkpoint_for(task))
+        from crest_train.policies.conventions import wrap
+
+        return wrap(load_policy(p.checkpoint_for(task)), convention, instruction)
     if trainable(p.type):
         return train_base(cfg, train_demos, task_dir / "checkpoints" / "0_base", progress)
-    return fixed_policy(p, envs, cfg.audit.n_envs)
+    blind = cfg.task.cameras is not None and not cfg.task.cameras  # task.cameras=[]
+    return fixed_policy(p, envs, cfg.audit.n_envs, instruction=instruction, blind=blind)

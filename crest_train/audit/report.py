@@ -236,6 +236,39 @@ def core_table(metrics: dict, info: dict) -> list[str]:
     return lines
 
 
+def inputs_section(info: dict) -> list[str]:
+    """What each task's policy saw and which demos were replayed and kept (new runs only)."""
+    out: list[str] = []
+    views = info.get("views") or {}
+    if any(v.get("convention") != "crest" or v.get("cameras") for v in views.values()):
+        out += ["## What the policy sees", "", "| task | convention | cameras | image | horizon |"]
+        out += ["|---|---|---|---|---|"]
+        for t, v in views.items():
+            how = " (from the checkpoint)" if v.get("detected") else ""
+            cams = ", ".join(v.get("cameras") or []) or "none"
+            size = f"{v['image_size']} px" if v.get("cameras") else "-"
+            out.append(
+                f"| {t} | {v['convention']}{how} | {cams} | {size} | {v.get('horizon') or '-'} |"
+            )
+        out.append("")
+    replay = info.get("demo_replay") or {}
+    if replay:
+        out += ["## Demo file replay", "", "| task | demos | replayed ok | excluded | max dev |"]
+        out += ["|---|---|---|---|---|"]
+        for t, r in replay.items():
+            out.append(
+                f"| {t} | {r['demos']} | {r['succeeded']} | {r['excluded']} | "
+                f"{r['max_state_deviation']:.3g} |"
+            )
+        out += [
+            "",
+            "Demos of a file recorded elsewhere are replayed open-loop from their "
+            "first state before the split; a demo whose replay fails is excluded.",
+            "",
+        ]
+    return out
+
+
 def _full_horizon_cell(m: dict) -> str:
     fh = m.get("full_horizon")
     if not fh:
@@ -329,6 +362,7 @@ def render_markdown(metrics: dict, info: dict) -> str:
         out.append("")
     if metrics.get("per_task_stages"):
         out += ["## Per task", ""] + per_task_stage_table(metrics) + [""]
+    out += inputs_section(info)
     out += ["## Core audit (base stage)", ""] + core_table(metrics, info) + [""]
     out += ["## Diagnostic panel", ""] + diagnostic_panel(metrics, info) + [""]
     for s in metrics["stages"]:

@@ -99,8 +99,16 @@ def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
 
 
 def stack_obs(obs: Sequence[Observation]) -> dict[str, np.ndarray]:
-    """B observations -> one float32 batch dict {key: (B, ...)} for ``policy.act``."""
-    return {k: np.stack([o[k] for o in obs]).astype(np.float32) for k in obs[0]}
+    """B observations -> one batch dict {key: (B, ...)} for ``policy.act``.
+
+    State keys become float32; camera images (``observation.images.*``) stay uint8 (B, H, W, 3).
+    """
+    return {
+        k: np.stack([o[k] for o in obs]).astype(
+            np.uint8 if k.startswith("observation.images.") else np.float32
+        )
+        for k in obs[0]
+    }
 
 
 def _mj_data(env: SimEnv):
@@ -248,6 +256,8 @@ def run_batch(
         if not any(alive):
             break
         batch = stack_obs([o if o is not None else template for o in obs])
+        if hasattr(policy, "set_active"):  # remote policies: no requests for ended episodes
+            policy.set_active([alive[i] and t < jobs[i].horizon for i in range(n)])
         actions = policy.act(batch)
         idx = []
         for i in range(n):

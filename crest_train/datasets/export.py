@@ -3,6 +3,7 @@
 Usage::
 
     python -m crest_train.datasets.export SOURCE --format lerobot|libero --out OUT
+        [--convention crest|lerobot_libero] [--drop observation.environment_state]
 
 SOURCE is one of
 
@@ -82,10 +83,16 @@ def export_one(path: Path, fmt: str, out: Path, args: argparse.Namespace) -> Pat
             data = {k: z[k] for k in z.files}
         return export_lerobot(data, out, args.repo_id, args.fps, instruction)
     demos = read_demos(path)
+    for key in args.drop or ():
+        for d in demos:
+            if d.obs.pop(key, None) is None:
+                raise ExportError(f"{path}: --drop {key}: data/{d.name}/obs has no '{key}'")
     if fmt == "lerobot":
         from crest_train.datasets.export_lerobot import export_lerobot
 
-        return export_lerobot(demos, out, args.repo_id, args.fps, instruction)
+        return export_lerobot(
+            demos, out, args.repo_id, args.fps, instruction, convention=args.convention
+        )
     from crest_train.datasets.export_libero import export_libero
 
     return export_libero(
@@ -110,6 +117,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=int, default=20, help="control frequency, Hz (default 20)")
     p.add_argument("--task-description", default=None, help="language instruction")
     p.add_argument("--bddl-file-name", default=None, help="LIBERO: the task's BDDL file")
+    p.add_argument(
+        "--convention",
+        default="crest",
+        choices=("crest", "lerobot_libero"),
+        help="lerobot: observation keys and layout (lerobot_libero: LeRobot's LIBERO env's)",
+    )
+    p.add_argument(
+        "--drop",
+        action="append",
+        metavar="KEY",
+        help="leave out an observation key (e.g. observation.environment_state, so a policy "
+        "trained on the export reads only images and proprioception); repeatable",
+    )
     args = p.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:

@@ -13,6 +13,19 @@ Features written (LeRobot names, so ``dataset_to_policy_features`` types them):
 ``task`` string (the language instruction). Simulator states (``Demo.states``) are not
 exported: the LIBERO export keeps them.
 
+Conventions (``convention=``, ``policies.conventions``). ``"crest"`` (the default) writes the
+features above. ``"lerobot_libero"`` writes a dataset in LeRobot's LIBERO layout, the one its
+LIBERO env shows a policy at eval time, so a LeRobot policy trained on it with LeRobot's own
+tools is audited as it is (``policy.obs_convention`` detected from its input features):
+``observation.images.image`` (agentview) and ``observation.images.image2`` (wrist) turned 180
+degrees (our image mirrored left to right: ``conventions.turned``), ``observation.state`` (8:
+eef pos 3, axis-angle 3, gripper qpos 2; ``conventions.lerobot_state``), ``action``, and no
+``observation.environment_state``. Its images come from demos recorded with cameras
+(``make_env(task, cameras=("agentview", "wrist"), camera_size=N)``: ``Demo.obs`` holds
+``observation.images.agentview`` / ``wrist``), never re-rendered or resized here: the policy
+must be trained on images rendered at the size its audit renders (a resize would change the
+pixels), so a given ``image_size`` is checked against the recorded one.
+
 The dataset is built in a hidden sibling directory and renamed into place, so a killed export
 never leaves a half dataset at ``root``; an existing ``root`` is never overwritten. Loading it
 back (``LeRobotDataset(repo_id, root=root)``) needs no network: ``open_lerobot`` checks the
@@ -28,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from crest_train.policies import conventions
+from crest_train.policies.conventions import LEROBOT_STATE_NAMES
 from crest_train.states.demo import Demo
 
 STATE_KEY = "observation.state"
@@ -38,6 +53,10 @@ DEFAULT_REPO_ID = "crest_train/export"
 VIDEO_BACKEND = "pyav"
 """Video decoder named to LeRobot, so it does not probe torchcodec (which needs a system FFmpeg
 and logs a long traceback when it has none); PyAV ships its own FFmpeg."""
+
+EXPORT_CONVENTIONS = ("crest", "lerobot_libero")
+"""Conventions a LeRobotDataset can be written in (OFT trains from LIBERO HDF5 / RLDS:
+``export_libero``)."""
 
 STATE_NAMES = [
     "eef_pos_x",
@@ -161,11 +180,68 @@ def lerobot_features(episode: dict, use_videos: bool = False) -> dict[str, dict]
         names = None
         if key == STATE_KEY and dim == len(STATE_NAMES):
             names = list(STATE_NAMES)
+        elif key == STATE_KEY and dim == len(LEROBOT_STATE_NAMES):
+            names = list(LEROBOT_STATE_NAMES)
         elif key == ACTION_KEY and dim == len(ACTION_NAMES):
             names = list(ACTION_NAMES)
         dtype = "bool" if value.dtype == bool else "float32"
         features[key] = {"dtype": dtype, "shape": (dim,), "names": names}
     return features
+
+
+def in_convention(
+    episode: dict,
+    convention: str = "crest",
+    cameras: Sequence[str] | None = None,
+    image_size: int | None = None,
+    name: str = "episode",
+) -> dict:
+    """An episode dict (``episodes_of``) with its observations in ``convention``.
+
+    ``"crest"``: unchanged. ``"lerobot_libero"``: the convention's image keys (turned), 8-D
+    state, ``action`` / ``next.*`` kept, every other ``observation.*`` key dropped.
+
+    Args:
+        episode: per-frame arrays (T, ...): our ``observation.*`` keys, ``action``, ...
+        convention: ``crest`` or ``lerobot_libero``.
+        cameras: the cameras to write (our names); None: the convention's (agentview, wrist).
+        image_size: the side the images must have, pixels (None: as recorded).
+        name: the episode's name, for errors.
+
+    Raises:
+        ValueError: another convention; a camera the episode was not recorded with, or
+            recorded at another size (names the key).
+    """
+    if convention not in EXPORT_CONVENTIONS:
+        raise ValueError(
+            f"convention: a LeRobotDataset is written in {' or '.join(EXPORT_CONVENTIONS)}, "
+            f"not {convention!r} (OpenVLA-OFT trains from LIBERO HDF5: export_libero)"
+        )
+    if convention == "crest":
+        return episode
+    conv = conventions.get(convention)
+    cams = conv.cameras if cameras is None else tuple(cameras)
+    obs = {}
+    for camera in cams:
+        if camera not in conv.image_keys:
+            raise ValueError(f"{convention} has no camera {camera!r}; it has {conv.cameras}")
+        key = IMAGE_PREFIX + camera
+        if key not in episode:
+            raise ValueError(f"{name}: no '{key}' (record the demos with cameras={conv.cameras!r})")
+        image = as_image(key, episode[key])
+        if image_size is not None and image.shape[1:3] != (image_size, image_size):
+            raise ValueError(
+                f"{name}: '{key}' was recorded at {image.shape[1]}x{image.shape[2]}, not "
+                f"{image_size}x{image_size} (record the demos at that camera_size)"
+            )
+        obs[key] = image
+    if STATE_KEY not in episode:
+        raise ValueError(f"{name}: no '{STATE_KEY}'")
+    obs[STATE_KEY] = episode[STATE_KEY]
+    mapped = conv.map(obs)
+    out = {k: v for k, v in mapped.items() if k.startswith("observation.")}
+    out.update({k: v for k, v in episode.items() if not k.startswith("observation.")})
+    return out
 
 
 def _task_strings(task_description, data_or_demos, n_episodes: int) -> list[str]:
@@ -198,6 +274,9 @@ def export_lerobot(
     *,
     robot_type: str = "panda",
     use_videos: bool = False,
+    convention: str = "crest",
+    cameras: Sequence[str] | None = None,
+    image_size: int | None = None,
 ) -> Path:
     """Write a LeRobotDataset v3 at ``root``.
 
@@ -212,18 +291,27 @@ def export_lerobot(
         robot_type: stored in ``meta/info.json``.
         use_videos: store images as MP4 (lossy, needs a video decoder to read back) instead of
             PNG frames (lossless, the default).
+        convention: ``"crest"`` (our keys) or ``"lerobot_libero"`` (LeRobot's LIBERO keys,
+            turned images, 8-D state; see the module docstring and ``in_convention``).
+        cameras: the convention's cameras to write (our names); None: all it reads.
+        image_size: the side the recorded images must have (checked, never resized).
 
     Returns:
         ``root``.
 
     Raises:
         FileExistsError: ``root`` exists.
-        ValueError: no episodes, or episodes with different feature sets / shapes.
+        ValueError: no episodes, or episodes with different feature sets / shapes; a
+            convention's camera missing from the demos or recorded at another size.
     """
     root = Path(root)
     if root.exists():
         raise FileExistsError(f"{root}: exists; refusing to overwrite it")
-    episodes = episodes_of(data_or_demos)
+    names = [d.name for d in data_or_demos] if not isinstance(data_or_demos, dict) else None
+    episodes = [
+        in_convention(ep, convention, cameras, image_size, names[i] if names else f"episode {i}")
+        for i, ep in enumerate(episodes_of(data_or_demos))
+    ]
     tasks = _task_strings(task_description, data_or_demos, len(episodes))
     kept = [(ep, task) for ep, task in zip(episodes, tasks, strict=True) if len(ep[ACTION_KEY])]
     if not kept:

@@ -98,7 +98,8 @@ def libero_demo_arrays(
 ) -> dict[str, np.ndarray]:
     """The LIBERO datasets of one demo: path (``obs/ee_states``, ``robot_states``, ...) -> array.
 
-    ``image_convention`` ``opengl`` flips our top-row-first images to bottom row first.
+    ``image_convention`` ``opengl`` flips our top-row-first images to bottom row first (each
+    frame upside down: ``frames[:, ::-1]``; the time axis is kept).
 
     Raises:
         ValueError: the demo has no 9-D ``observation.state``, or images of the wrong shape.
@@ -129,7 +130,7 @@ def libero_demo_arrays(
                 img = as_image(our_key, demo.obs[our_key])
             except ValueError as exc:
                 raise ValueError(f"{demo.name}: {exc}") from None
-            out[f"obs/{libero_key}"] = img[::-1] if image_convention == "opengl" else img
+            out[f"obs/{libero_key}"] = img[:, ::-1] if image_convention == "opengl" else img
     n = demo.length
     bad = {k: len(v) for k, v in out.items() if len(v) != n}
     if bad:
@@ -219,3 +220,51 @@ def _write_libero_demo(g: h5py.Group, demo: Demo, arrays: dict, with_snapshot: b
     g.attrs["source_demo"] = demo.name
     if with_snapshot and demo.init_snapshot is not None:
         write_snapshot(g, demo.init_snapshot)
+
+
+def with_camera_images(demos: Sequence[Demo], env, image_keys: Sequence[str]) -> list[Demo]:
+    """``demos`` with the camera images ``env`` renders, replayed in ``env`` where missing.
+
+    A demo whose obs hold every key of ``image_keys`` is kept as it is; another is replayed
+    open loop in ``env`` (an env of the demos' task rendering those cameras): from its exact
+    ``init_snapshot`` when it has one (bitwise the recording for our own demos), else
+    ``reset_to_flat(states[0], model_file)``, stepping its actions and taking each image
+    before each action. Its other obs, states and actions are kept.
+
+    Raises:
+        ValueError: ``env`` does not render one of ``image_keys``.
+    """
+    out = []
+    for demo in demos:
+        if all(k in demo.obs for k in image_keys):
+            out.append(demo)
+            continue
+        if demo.init_snapshot is not None:
+            obs = env.restore(demo.init_snapshot)
+        else:
+            obs = env.reset_to_flat(np.asarray(demo.states[0]), demo.model_file)
+        if not all(k in obs for k in image_keys):
+            obs = env.observation()
+        missing = [k for k in image_keys if k not in obs]
+        if missing:
+            raise ValueError(f"{demo.name}: the env renders no {', '.join(missing)}")
+        frames: dict[str, list[np.ndarray]] = {k: [obs[k]] for k in image_keys}
+        for action in demo.actions[:-1]:
+            obs = env.step(np.asarray(action))
+            for k in image_keys:
+                frames[k].append(obs[k])
+        images = {k: np.stack(v).astype(np.uint8) for k, v in frames.items()}
+        out.append(
+            Demo(
+                name=demo.name,
+                states=demo.states,
+                actions=demo.actions,
+                obs={**demo.obs, **images},
+                model_file=demo.model_file,
+                rewards=demo.rewards,
+                dones=demo.dones,
+                init_snapshot=demo.init_snapshot,
+                attrs=dict(demo.attrs),
+            )
+        )
+    return out

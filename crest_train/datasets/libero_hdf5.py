@@ -15,7 +15,8 @@ OpenVLA-OFT's dataset scripts replay), which is not bitwise (the controller's an
 objects' state are not in ``init_state``). The returned demos carry the recorded actions
 unchanged, the replayed states, our observations, the replay start as ``init_snapshot`` (so the
 audit's prefix replay reproduces the replay exactly) and attrs ``replay_success`` (LIBERO's
-predicate held after some action) and ``replay_success_step`` (1-based, -1 if never).
+predicate held after some action), ``replay_success_step`` (1-based, -1 if never) and, when
+the file's ``states`` fit the model, ``replay_max_deviation`` (max-abs, replayed vs recorded).
 """
 
 from __future__ import annotations
@@ -45,22 +46,85 @@ def is_libero_file(path: str | Path) -> bool:
 def libero_file_task(path: str | Path) -> str:
     """The LIBERO task (``libero_<suite>/<i>``) a LIBERO-format file records.
 
+    By ``env_args["libero"]["task"]`` (files we write), else its BDDL file
+    (``data.attrs['bddl_file_name']`` or ``env_args.env_kwargs.bddl_file_name``), else the
+    ``language_instruction`` of ``data.attrs['problem_info']`` (first standard suite's task).
+
     Raises:
-        ValueError: the file names no task (no ``env_args["libero"]`` nor BDDL file).
+        ValueError: the file names no task this install knows (one line naming the field).
     """
     with h5py.File(path, "r") as f:
-        attrs = f["data"].attrs
-        env_args = json.loads(attrs["env_args"]) if "env_args" in attrs else {}
-        bddl = attrs.get("bddl_file_name")
+        attrs = dict(f["data"].attrs)
+    env_args = json.loads(attrs["env_args"]) if "env_args" in attrs else {}
     task = (env_args.get("libero") or {}).get("task")
     if task:
         return str(task)
-    bddl = bddl or (env_args.get("env_kwargs") or {}).get("bddl_file_name")
+    field, bddl = "data.attrs['bddl_file_name']", attrs.get("bddl_file_name")
     if not bddl:
-        raise ValueError(f"{path}: LIBERO file names no task (no env_args.libero, no BDDL file)")
-    from crest_train.envs.libero_env import task_for_bddl
+        field = "data.attrs['env_args'].env_kwargs.bddl_file_name"
+        bddl = (env_args.get("env_kwargs") or {}).get("bddl_file_name")
+    if bddl:
+        from crest_train.envs.libero_env import task_for_bddl
 
-    return task_for_bddl(bddl.decode() if isinstance(bddl, bytes) else str(bddl))
+        bddl = bddl.decode() if isinstance(bddl, bytes) else str(bddl)
+        try:
+            return task_for_bddl(bddl)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {field} {bddl!r}: {exc}") from None
+    language = _language(attrs.get("problem_info"))
+    task = _task_for_language(language) if language else None
+    if task:
+        return task
+    raise ValueError(
+        f"{path}: LIBERO file names no task this install knows: no env_args.libero.task, no "
+        f"data.attrs['bddl_file_name'], data.attrs['problem_info'].language_instruction "
+        f"{language!r} matches no task"
+    )
+
+
+def _language(problem_info) -> str:
+    """``problem_info``'s instruction (LIBERO stores it as a string or a list of strings)."""
+    if problem_info is None:
+        return ""
+    try:
+        info = json.loads(
+            problem_info.decode() if isinstance(problem_info, bytes) else problem_info
+        )
+    except (TypeError, ValueError):
+        return ""
+    text = info.get("language_instruction", "") if isinstance(info, dict) else ""
+    return ("".join(text) if isinstance(text, list) else str(text)).strip().strip('"')
+
+
+def _task_for_language(language: str) -> str | None:
+    """The first task of the standard suites whose language is ``language``, else None."""
+    from crest_train.envs.libero_env import STANDARD_SUITES, load_suite
+
+    for suite in STANDARD_SUITES:
+        suite_obj = load_suite(suite)
+        for i in range(suite_obj.n_tasks):
+            if suite_obj.get_task(i).language.strip() == language:
+                return f"{suite}/{i}"
+    return None
+
+
+def libero_file_env_args(path: str | Path) -> dict:
+    """The env a LIBERO-format file records, for ``tasks.env_from_env_args``.
+
+    Its ``env_args`` when they name a LIBERO task (files we export); else
+    ``{"libero": {"task": libero_file_task(path)}, "problem_info", "bddl_file_name"}``.
+    """
+    with h5py.File(path, "r") as f:
+        attrs = dict(f["data"].attrs)
+    env_args = json.loads(attrs["env_args"]) if "env_args" in attrs else {}
+    if (env_args.get("libero") or {}).get("task"):
+        return env_args
+    text = {k: v.decode() if isinstance(v, bytes) else v for k, v in attrs.items()}
+    return {
+        "libero": {"task": libero_file_task(path)},
+        "problem_info": {"language_instruction": _language(text.get("problem_info"))},
+        "bddl_file_name": str(text.get("bddl_file_name", "")),
+    }
 
 
 def _start(env, g: h5py.Group, seed: int) -> None:
@@ -87,6 +151,7 @@ def replay_libero_demo(env, g: h5py.Group, name: str, seed: int = 0) -> Demo:
     init = env.snapshot()
     obs = env.observation()
     states, seq = [], {k: [] for k in obs}
+    recorded = g["states"][()] if "states" in g else None
     success_step = -1
     for t, action in enumerate(actions):
         states.append(env.flat_state())
@@ -96,6 +161,9 @@ def replay_libero_demo(env, g: h5py.Group, name: str, seed: int = 0) -> Demo:
         if success_step < 0 and env.success():
             success_step = t + 1
     n = len(actions)
+    attrs = {"replay_success": success_step >= 0, "replay_success_step": success_step}
+    if recorded is not None and recorded.shape == (n, states[0].size):
+        attrs["replay_max_deviation"] = float(np.max(np.abs(np.stack(states) - recorded)))
     rewards = np.asarray(g["rewards"][()], dtype=np.float64) if "rewards" in g else np.zeros(n)
     dones = np.asarray(g["dones"][()], dtype=np.int64) if "dones" in g else np.zeros(n, np.int64)
     return Demo(
@@ -107,7 +175,7 @@ def replay_libero_demo(env, g: h5py.Group, name: str, seed: int = 0) -> Demo:
         rewards=rewards,
         dones=dones,
         init_snapshot=init,
-        attrs={"replay_success": success_step >= 0, "replay_success_step": success_step},
+        attrs=attrs,
     )
 
 

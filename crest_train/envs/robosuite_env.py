@@ -512,6 +512,45 @@ class RobosuiteEnv:
         self._set_gripper_action(gripper_action)
         return self.observation()
 
+    def reset_to_demo_start(self, flat: np.ndarray, model_xml: str) -> Observation:
+        """A recorded demo's start, exactly as stock robosuite / robomimic play it back.
+
+        robosuite's ``playback_demonstrations_from_hdf5.py`` and robomimic's
+        ``EnvRobosuite.reset_to``: ``env.reset()``, ``reset_from_xml_string(edit_model_xml(
+        model_xml))`` (always recompiled; robosuite resets deterministically: controller
+        rebuilt at the robot's noise-free ``init_qpos``, kinematics cached there), ``sim.reset()``,
+        ``set_state_from_flattened(flat)``, ``sim.forward()``. Nothing is refreshed or inferred
+        (unlike ``reset_to_flat``). The only departures, neither of which changes the state: the
+        first ``reset()`` runs under a fixed numpy seed (the global RNG is left as it was; the
+        recompile discards what it drew), and the gripper's integrated command is set to a fresh
+        gripper's zeros (what stock gets from a hard reset, with any ``hard_reset``).
+
+        Args:
+            flat: ``[time, qpos (nq), qvel (nv)]`` of the demo's first state, float64.
+            model_xml: the demo's ``model_file`` (the XML recorded with the episode).
+
+        Raises:
+            ValueError: the XML does not compile (robosuite / MuJoCo's message), or ``flat``
+                does not fit the compiled model.
+        """
+        with _numpy_seed(0):
+            self.env.reset()
+        self._rebuild(self.env.edit_model_xml(model_xml))
+        self._xml_source = model_xml
+        sim = self.sim
+        sim.reset()
+        flat = np.asarray(flat, dtype=np.float64)
+        if flat.shape != (1 + sim.model.nq + sim.model.nv,):
+            raise ValueError(
+                f"flat state has {flat.size} entries, the model of model_file "
+                f"{1 + sim.model.nq + sim.model.nv} (1 + nq + nv)"
+            )
+        sim.set_state_from_flattened(flat)
+        sim.forward()
+        gripper = self.robot.gripper
+        gripper.current_action = np.zeros(gripper.dof)
+        return self.observation()
+
     def _deterministic_soft_reset(self) -> None:
         self.env.deterministic_reset = True
         try:

@@ -17,21 +17,36 @@ def trainable(policy_type: str) -> bool:
     return policy_type in TRAINABLE
 
 
-def fixed_policy(p: PolicyConfig, envs: Callable[[], list], n_envs: int):
+def fixed_policy(
+    p: PolicyConfig,
+    envs: Callable[[], list],
+    n_envs: int,
+    instruction: str = "",
+    blind: bool = False,
+):
     """``zero``, ``expert`` (bound to ``envs()``), or a remote client of ``p.url``.
 
     Args:
         p: the policy config.
         envs: gives the in-process envs the audit steps (only ``expert`` reads them).
         n_envs: rollouts stepped together (a remote client's batch).
+        instruction: the task's language instruction; a remote client sends
+            ``p.instruction`` when given, else this.
+        blind: ``openvla_oft_remote``: the explicit state-only opt-out (the run renders no
+            cameras: ``task.cameras=[]``): black images and an empty instruction are sent as
+            they are instead of stopping the run (``RemotePolicy``'s ``blind``).
     """
     from crest_train.policies import POLICIES
 
     if p.type == "expert":
         return POLICIES.make("expert", envs=envs())
     if p.type in REMOTE:
-        kwargs = {"url": p.url, "instruction": p.instruction, "n_envs": n_envs}
+        kwargs = {"url": p.url, "instruction": p.instruction or instruction, "n_envs": n_envs}
         if p.type == "openvla_oft_remote":
-            kwargs |= {"binarize_gripper": p.binarize_gripper, "send_obs": p.send_obs}
+            kwargs |= {
+                "binarize_gripper": p.binarize_gripper,
+                "send_obs": p.send_obs,
+                "blind": blind,
+            }
         return POLICIES.make(p.type, **kwargs)
     return POLICIES.make(p.type)

@@ -27,6 +27,20 @@ ACTION_KEY = "action"
 ACTION_LOW, ACTION_HIGH = -1.0, 1.0
 
 
+def image_tensor(key: str, images) -> Tensor:
+    """Env images (B, H, W, 3) uint8 as LeRobot feeds policies: (B, 3, H, W) float32 in [0, 1].
+
+    The same conversion as LeRobot's ``envs.utils.preprocess_observation``.
+
+    Raises:
+        ValueError: not (B, H, W, 3) uint8 (names the key).
+    """
+    arr = np.asarray(images)
+    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+        raise ValueError(f"{key} must be (B, H, W, 3) uint8, got {arr.shape} {arr.dtype}")
+    return torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255.0
+
+
 def register_crest_types() -> None:
     """Import our LeRobot policy types so ``PreTrainedConfig`` can resolve them by name."""
     import crest_train.policies.crest_mlp  # noqa: F401
@@ -245,13 +259,35 @@ class LeRobotPolicy:
         missing = [k for k in keys if k not in obs]
         if missing:
             raise KeyError(f"observation lacks {missing}; policy inputs are {keys}")
-        batch = {k: torch.as_tensor(np.asarray(obs[k], np.float32)) for k in keys}
-        sizes = {k: v.shape[0] for k, v in batch.items()}
-        if any(v.ndim != 2 or v.shape[0] != self.n_envs for v in batch.values()):
-            raise ValueError(f"expected (n_envs={self.n_envs}, D) per key, got {sizes}")
+        images = self._image_keys()
+        batch = {
+            k: image_tensor(k, obs[k])
+            if k in images
+            else torch.as_tensor(np.asarray(obs[k], np.float32))
+            for k in keys
+        }
+        sizes = {k: tuple(v.shape) for k, v in batch.items()}
+        bad = [
+            k
+            for k, v in batch.items()
+            if v.shape[0] != self.n_envs or v.ndim != (4 if k in images else 2)
+        ]
+        if bad:
+            raise ValueError(
+                f"expected (n_envs={self.n_envs}, D) per state key and (n_envs, H, W, 3) uint8 "
+                f"per image key, got {sizes}"
+            )
         with torch.no_grad():
             out = self.preprocessor(batch)
         return {k: out[k] for k in keys}
+
+    def _image_keys(self) -> frozenset[str]:
+        """The model's image input features (LeRobot ``FeatureType.VISUAL``)."""
+        from lerobot.configs import FeatureType
+
+        return frozenset(
+            k for k, f in self.config.input_features.items() if f.type is FeatureType.VISUAL
+        )
 
     def _push_history(self, normed: dict[str, Tensor]) -> None:
         for i, hist in enumerate(self._history):

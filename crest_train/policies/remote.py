@@ -31,10 +31,19 @@ when that env's queue is empty (OpenVLA-OFT's ``action_queue``). ``reset(n)`` / 
 clear queues; in the raw convention the next request of a reset env carries ``reset: true`` so
 the server clears that session's state (also in the LIBERO convention with ``send_obs``).
 
-State-only deployments: this project's envs render no cameras. Observation dicts may carry
-``observation.images.agentview`` / ``observation.images.wrist`` (B, H, W, 3) uint8; when they do
-not, the LIBERO convention sends black 224x224x3 images (a warning says so once). An OpenVLA-OFT
-model then acts blind: useful to exercise the protocol, not to measure the VLA.
+Images and instruction (LIBERO convention): every request of every env carries that env's
+``observation.images.agentview`` / ``observation.images.wrist`` (B, H, W, 3) uint8 (the app
+renders them for ``policy=openvla_oft_remote``: ``task.cameras``) and the task's language
+instruction. An observation lacking either image is an error (one line naming ``task.cameras``)
+and so is an empty instruction (naming ``policy.instruction``), unless the client is built with
+``blind=True``: the explicit state-only opt-out, which sends black 224x224x3 images (a warning
+says so once); an OpenVLA-OFT model then acts blind: useful to exercise the protocol, not to
+measure the VLA.
+
+``probe(obs)`` sends one request built from a real observation batch (env 0) before any
+rollout and checks the answer: JSON (json_numpy), a finite (K, ``action_dim``) chunk (K >= 1,
+or ``chunk`` when given); anything else raises ``RemotePolicyError`` naming the url and the
+field. The probe's chunk is discarded and no env's queue or session changes.
 """
 
 from __future__ import annotations
@@ -316,26 +325,48 @@ def _error_text(reply: Any) -> str:
     return _one_line(reply.text)
 
 
-def as_chunk(answer: Any, action_dim: int, dtype: Any = np.float32) -> np.ndarray:
+def as_chunk(
+    answer: Any,
+    action_dim: int,
+    dtype: Any = np.float32,
+    url: str = "",
+    chunk_len: int | None = None,
+) -> np.ndarray:
     """A server answer (list of K arrays (A,), or (K, A), or one (A,)) as ``dtype`` (K, A).
 
+    Args:
+        answer: the decoded answer.
+        action_dim: A, the width the answer must have.
+        dtype: the chunk's dtype.
+        url: the server, named in the errors.
+        chunk_len: K the answer must have (None: any K >= 1).
+
     Raises:
-        RemotePolicyError: not numeric, empty, not finite or not ``action_dim`` wide.
+        RemotePolicyError: not numeric, empty, not finite, not ``action_dim`` wide or not
+            ``chunk_len`` long (one line naming the server and the answer's shape).
     """
+    where = f"server at {url}: " if url else ""
     try:
         chunk = np.asarray(answer, dtype=dtype)
     except (TypeError, ValueError):
         raise RemotePolicyError(
-            f"server answer is not an action chunk: {_one_line(repr(answer))}"
+            f"{where}answer to /act is not an action chunk: {_one_line(repr(answer))}"
         ) from None
     if chunk.ndim == 1:
         chunk = chunk[None]
-    if chunk.ndim != 2 or chunk.shape[0] == 0 or chunk.shape[1] != action_dim:
+    k = "K" if chunk_len is None else str(chunk_len)
+    if (
+        chunk.ndim != 2
+        or chunk.shape[0] == 0
+        or chunk.shape[1] != action_dim
+        or (chunk_len is not None and chunk.shape[0] != chunk_len)
+    ):
         raise RemotePolicyError(
-            f"expected a (K, {action_dim}) action chunk, got shape {chunk.shape}"
+            f"{where}expected a ({k}, {action_dim}) action chunk, got shape {chunk.shape} "
+            f"(action dim {action_dim}: the env's)"
         )
     if not np.all(np.isfinite(chunk)):
-        raise RemotePolicyError("server answered non-finite actions")
+        raise RemotePolicyError(f"{where}answered non-finite actions")
     return chunk
 
 
@@ -364,6 +395,11 @@ class RemotePolicy:
             a real OFT server ignores them). The raw convention always sends every array.
         sessions: Send ``session`` / ``reset`` fields (default: on for ``raw`` and for
             ``send_obs``, off otherwise so the body is exactly OFT's).
+        blind: LIBERO convention: the explicit state-only opt-out. An observation without
+            ``observation.images.agentview`` / ``wrist`` then gets black 224x224 images (warned
+            once) and an empty instruction is sent as it is; without it (the default) both are
+            errors.
+        chunk: K every answer must have (None: any K >= 1; OpenVLA-OFT's LIBERO models: 8).
     """
 
     def __init__(
@@ -382,6 +418,8 @@ class RemotePolicy:
         binarize_gripper: bool = True,
         send_obs: bool = False,
         sessions: bool | None = None,
+        blind: bool = False,
+        chunk: int | None = None,
     ):
         if convention not in CONVENTIONS:
             raise ValueError(f"convention: {convention!r} not in {CONVENTIONS}")
@@ -394,6 +432,8 @@ class RemotePolicy:
         self.action_dim = action_dim
         self.binarize_gripper = binarize_gripper
         self.send_obs = send_obs
+        self.blind = blind
+        self.chunk = chunk
         self.sessions = (convention == "raw" or send_obs) if sessions is None else sessions
         self.max_workers = max(1, int(max_workers))
         self.requests = 0
@@ -433,6 +473,15 @@ class RemotePolicy:
         self.n_envs = n_envs
         self._queues: list[deque] = [deque() for _ in range(n_envs)]
         self._fresh = [True] * n_envs
+        self._active = [True] * n_envs
+
+    def set_active(self, active) -> None:
+        """Which envs still roll out, (B,) bool.
+
+        Ended ones ask the server nothing until ``reset`` and get zero actions (the rollout
+        discards them): a 7B server is not queried for lanes whose episode is over.
+        """
+        self._active = [bool(a) for a in active]
 
     def reset_envs(self, env_ids: list[int] | np.ndarray) -> None:
         """Start fresh episodes in some envs only; the others keep their queues."""
@@ -454,14 +503,17 @@ class RemotePolicy:
             float32 (B, action_dim) actions, env-ready (LIBERO gripper conventions applied).
 
         Raises:
-            RemotePolicyError: the server failed (see ``ActClient.post``).
+            RemotePolicyError: the server failed (see ``ActClient.post``), or (LIBERO
+                convention, without ``blind``) the observation lacks an image or the
+                instruction is empty.
         """
         batch = len(next(iter(obs.values())))
         if batch != self.n_envs:
             raise ValueError(
                 f"batch of {batch} observations for n_envs={self.n_envs}; call reset(n)"
             )
-        need = [i for i, q in enumerate(self._queues) if not q]
+        self._check_inputs(obs)
+        need = [i for i, q in enumerate(self._queues) if not q and self._active[i]]
         if need:
             bodies = [self._body(obs, i) for i in need]
             if self.max_workers > 1 and len(need) > 1:
@@ -473,7 +525,56 @@ class RemotePolicy:
                 self._queues[i].extend(self._decode(answer))
                 self._fresh[i] = False
                 self.requests += 1
-        return np.stack([q.popleft() for q in self._queues]).astype(np.float32)
+        dim = self.action_dim
+        return np.stack([q.popleft() if q else np.zeros(dim) for q in self._queues]).astype(
+            np.float32
+        )
+
+    def probe(self, obs: ObservationBatch) -> np.ndarray:
+        """One request built from env 0 of a real observation batch; the checked chunk.
+
+        For the app to call once before any rollout: a server that answers a wrong chunk shape
+        or action dim, non-finite actions, a non-JSON body or ``"error"`` stops the run here,
+        in one line. The chunk is discarded: no env's queue, session or ``reset`` flag changes
+        (the request uses a session of its own, reset).
+
+        Args:
+            obs: an observation batch as ``act`` takes it (B >= 1; only env 0 is sent).
+
+        Returns:
+            The decoded chunk (K, ``action_dim``), env-ready (as ``act`` would execute it).
+
+        Raises:
+            RemotePolicyError: the inputs (images, instruction) or the answer are wrong; the
+                message names the url (``policy.url``) and the field.
+        """
+        self._check_inputs(obs)
+        body = self._body(obs, 0)
+        if self.sessions:
+            body["session"] = f"{self._client_id}/probe"
+            body["reset"] = True
+        try:
+            answer = self.client.post("/act", body)
+            return self._decode(answer)
+        except RemotePolicyError as exc:
+            raise RemotePolicyError(f"policy.url: probe failed: {exc}") from None
+
+    def _check_inputs(self, obs: ObservationBatch) -> None:
+        """LIBERO convention: the images and instruction OFT prompts with are there."""
+        if self.convention != "libero" or self.blind:
+            return
+        missing = [k for k in (AGENTVIEW_KEY, WRIST_KEY) if k not in obs]
+        if missing:
+            raise RemotePolicyError(
+                f"task.cameras: the observation lacks {', '.join(missing)}; the OpenVLA-OFT "
+                "client sends the task's agentview and wrist images in every request (render "
+                "them: task.cameras=[agentview,wrist])"
+            )
+        if not self.instruction.strip():
+            raise RemotePolicyError(
+                "policy.instruction: empty; the OpenVLA-OFT client sends the task's language "
+                "instruction in every request (set policy.instruction or use a task with one)"
+            )
 
     def _body(self, obs: ObservationBatch, i: int) -> dict[str, Any]:
         if self.convention == "libero":
@@ -498,6 +599,7 @@ class RemotePolicy:
     def _image(self, obs: ObservationBatch, key: str, i: int) -> np.ndarray:
         """Env ``i``'s image under ``key`` in OFT's convention (``oft_image``), else black.
 
+        Black only with ``blind`` (``_check_inputs`` refuses a missing image otherwise).
         Non-224 images are sent at their own size: OFT's server resizes them with its training
         pipeline (``prepare_images_for_vla`` -> ``resize_image_for_policy``).
         """
@@ -511,7 +613,7 @@ class RemotePolicy:
         if not self._warned_blind:
             warnings.warn(
                 f"no {key} in the observation: sending black {OFT_IMAGE_SIZE}x{OFT_IMAGE_SIZE} "
-                "images (state-only deployment)",
+                "images (blind=True: state-only deployment)",
                 stacklevel=3,
             )
             self._warned_blind = True
@@ -519,9 +621,9 @@ class RemotePolicy:
 
     def _decode(self, answer: Any) -> np.ndarray:
         if self.convention == "libero":
-            chunk = as_chunk(answer, self.action_dim, dtype=np.float64)
+            chunk = as_chunk(answer, self.action_dim, np.float64, self.url, self.chunk)
             return libero_gripper_to_env(chunk, binarize=self.binarize_gripper)
-        return as_chunk(answer, self.action_dim)
+        return as_chunk(answer, self.action_dim, np.float32, self.url, self.chunk)
 
 
 class OpenVLAOFTRemotePolicy(RemotePolicy):

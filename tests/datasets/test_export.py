@@ -186,7 +186,7 @@ def test_libero_export_layout_and_replay(demos, env_args, tmp_path):
             if i == 0:  # LIBERO's raw OpenGL frames: bottom row first
                 assert data.attrs["macros_image_convention"] == "opengl"
                 rgb = g["obs/agentview_rgb"][()]
-                assert rgb.dtype == np.uint8 and np.array_equal(rgb, img[::-1])
+                assert rgb.dtype == np.uint8 and np.array_equal(rgb, img[:, ::-1])  # rows, not time
             s = d.obs[STATE_KEY].astype(np.float64)
             assert np.array_equal(g["states"][()], d.states)
             assert np.array_equal(g["robot_states"][()], np.c_[s[:, 7:9], s[:, :3], s[:, 3:7]])

@@ -4,6 +4,7 @@ Servers are real (uvicorn on 127.0.0.1, real HTTP, real json_numpy); the OpenVLA
 below answers like ``vla-scripts/deploy.py`` (a list of K action arrays, or ``"error"``).
 """
 
+import re
 import socket
 import time
 
@@ -119,6 +120,13 @@ def test_libero_state_layout():
 # --- against a live OpenVLA-OFT stand-in -------------------------------------------------------
 
 
+def images(b, rng, size=32):
+    return {
+        "observation.images.agentview": rng.integers(0, 255, (b, size, size, 3), dtype=np.uint8),
+        "observation.images.wrist": rng.integers(0, 255, (b, size, size, 3), dtype=np.uint8),
+    }
+
+
 def test_libero_open_loop_chunk_one_request_per_chunk(chunk):
     app = oft_stub(chunk)
     with start_app(app) as server:
@@ -127,18 +135,13 @@ def test_libero_open_loop_chunk_one_request_per_chunk(chunk):
         assert policy.policy_id == f"openvla_oft_remote@{server.url}"
         rng = np.random.default_rng(1)
         policy.reset(2)
-        agent = rng.integers(0, 255, size=(2, 256, 256, 3), dtype=np.uint8)
+        cams = images(2, rng, 256)
         got = []
         for t in range(K):
-            obs = state_obs(2, rng)
-            obs["observation.images.agentview"] = agent
+            obs = state_obs(2, rng) | cams
             if t == 0:
                 first = obs
-            if t == 0:  # no wrist camera: black images, said once
-                with pytest.warns(UserWarning, match="black 224x224"):
-                    got.append(policy.act(obs))
-            else:
-                got.append(policy.act(obs))
+            got.append(policy.act(obs))
         assert policy.requests == 2 and len(app.state.bodies) == 2  # one per env for K steps
         expected = libero_gripper_to_env(chunk)
         for t in range(K):
@@ -146,20 +149,94 @@ def test_libero_open_loop_chunk_one_request_per_chunk(chunk):
         body = app.state.bodies[1]  # env 1's request, made at t = 0
         assert set(body) == {"full_image", "wrist_image", "state", "instruction"}  # OFT's keys
         assert body["instruction"] == "lift the cube"
-        np.testing.assert_array_equal(body["full_image"], agent[1][:, ::-1])
-        assert body["wrist_image"].shape == (224, 224, 3) and not body["wrist_image"].any()
+        np.testing.assert_array_equal(
+            body["full_image"], cams["observation.images.agentview"][1][:, ::-1]
+        )
+        np.testing.assert_array_equal(
+            body["wrist_image"], cams["observation.images.wrist"][1][:, ::-1]
+        )
         np.testing.assert_array_equal(body["state"], libero_state(first["observation.state"][1]))
-        policy.act(state_obs(2, rng) | {"observation.images.agentview": agent})  # queue ran dry
+        policy.act(state_obs(2, rng) | cams)  # queue ran dry
         assert policy.requests == 4
         policy.reset_envs([0])
-        policy.act(state_obs(2, rng) | {"observation.images.agentview": agent})
+        policy.act(state_obs(2, rng) | cams)
         assert policy.requests == 5  # only env 0 asked again
         policy.close()
 
 
+def test_missing_images_or_instruction_stop_before_any_request(chunk):
+    app = oft_stub(chunk)
+    rng = np.random.default_rng(0)
+    with start_app(app) as server:
+        policy = OpenVLAOFTRemotePolicy(server.url, instruction="lift the cube")
+        agent_only = state_obs(1, rng) | {
+            "observation.images.agentview": images(1, rng)["observation.images.agentview"]
+        }
+        with pytest.raises(RemotePolicyError) as err:
+            policy.act(agent_only)
+        msg = str(err.value)
+        assert msg.startswith("task.cameras: the observation lacks observation.images.wrist")
+        assert "\n" not in msg
+        with pytest.raises(RemotePolicyError, match="^task.cameras: .*agentview, .*wrist"):
+            policy.probe(state_obs(1, rng))
+        silent = OpenVLAOFTRemotePolicy(server.url)  # instruction "" (never filled)
+        with pytest.raises(RemotePolicyError, match="^policy.instruction: empty"):
+            silent.act(state_obs(1, rng) | images(1, rng))
+        assert app.state.bodies == []  # nothing was sent
+        # the explicit state-only opt-out: black 224x224 images, said once
+        blind = OpenVLAOFTRemotePolicy(server.url, blind=True)
+        with pytest.warns(UserWarning, match="black 224x224"):
+            blind.act(state_obs(1, rng))
+        body = app.state.bodies[-1]
+        assert body["wrist_image"].shape == (224, 224, 3) and not body["wrist_image"].any()
+        assert body["instruction"] == ""
+
+
+def test_probe_checks_the_answer_and_leaves_queues_alone(chunk):
+    rng = np.random.default_rng(0)
+    obs = state_obs(2, rng) | images(2, rng)
+    app = oft_stub(chunk)
+    with start_app(app) as server:
+        policy = OpenVLAOFTRemotePolicy(server.url, instruction="lift the cube", n_envs=2)
+        out = policy.probe(obs)
+        np.testing.assert_array_equal(out, libero_gripper_to_env(chunk))
+        assert len(app.state.bodies) == 1 and policy.requests == 0
+        np.testing.assert_array_equal(
+            app.state.bodies[0]["full_image"], obs["observation.images.agentview"][0][:, ::-1]
+        )
+        policy.act(obs)
+        assert policy.requests == 2  # the probe's chunk entered no queue
+        with pytest.raises(RemotePolicyError, match=r"expected a \(8, 7\) action chunk"):
+            OpenVLAOFTRemotePolicy(server.url, instruction="x", chunk=8).probe(obs)
+    bad = {
+        "wide": (oft_stub(np.zeros((8, 6), np.float32)), r"expected a \(K, 7\) .*\(8, 6\)"),
+        "3-D": (oft_stub(np.zeros((2, 8, 7), np.float32)), r"expected a \(K, 7\) .*\(2, 8, 7\)"),
+        "nan": (oft_stub(np.full((8, 7), np.nan, np.float32)), "non-finite"),
+    }
+    for name, (stub, pattern) in bad.items():
+        with start_app(stub) as server:
+            policy = OpenVLAOFTRemotePolicy(server.url, instruction="lift the cube")
+            with pytest.raises(RemotePolicyError) as err:
+                policy.probe(obs)
+        msg = str(err.value)
+        assert msg.startswith(f"policy.url: probe failed: server at {server.url}"), name
+        assert re.search(pattern, msg) and "\n" not in msg, (name, msg)
+    text = FastAPI()
+
+    @text.post("/act")
+    async def act(request: Request):
+        return Response("<html>not json</html>", media_type="text/html")
+
+    with start_app(text) as server, pytest.raises(RemotePolicyError) as err:
+        OpenVLAOFTRemotePolicy(server.url, instruction="x").probe(obs)
+    msg = str(err.value)
+    assert msg.startswith(f"policy.url: probe failed: server at {server.url} sent a body that")
+    assert "not JSON" in msg and "\n" not in msg
+
+
 def test_server_error_answer_is_one_line_error(chunk):
     with start_app(oft_stub(chunk)) as server:
-        policy = OpenVLAOFTRemotePolicy(server.url, instruction="fail")
+        policy = OpenVLAOFTRemotePolicy(server.url, instruction="fail", blind=True)
         with pytest.raises(RemotePolicyError) as err, pytest.warns(UserWarning):
             policy.act(state_obs(1, np.random.default_rng(0)))
     assert str(err.value) == f"server at {server.url} answered 'error' for /act"
@@ -168,7 +245,7 @@ def test_server_error_answer_is_one_line_error(chunk):
 def test_5xx_is_retried_with_backoff(chunk):
     app = oft_stub(chunk, fail_first=2)
     with start_app(app) as server:
-        policy = RemotePolicy(server.url, convention="libero", tries=3, backoff_s=0.01)
+        policy = RemotePolicy(server.url, convention="libero", tries=3, backoff_s=0.01, blind=True)
         with pytest.warns(UserWarning):
             policy.act(state_obs(1, np.random.default_rng(0)))
         assert app.state.calls == 3 and policy.requests == 1
@@ -194,7 +271,7 @@ def test_unreachable_port_fails_after_n_tries_quickly():
 
 def test_wrong_chunk_width_is_an_error():
     with start_app(oft_stub(np.zeros((2, 8), np.float32))) as server:
-        policy = OpenVLAOFTRemotePolicy(server.url)
+        policy = OpenVLAOFTRemotePolicy(server.url, blind=True)
         wrong = pytest.raises(RemotePolicyError, match=r"expected a \(K, 7\) action chunk")
         with wrong, pytest.warns(UserWarning):
             policy.act(state_obs(1, np.random.default_rng(0)))

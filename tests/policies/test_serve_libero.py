@@ -27,6 +27,7 @@ from crest_train.policies.serve import start_server
 B, STEPS, CHUNK = 3, 11, 4
 RESETS = {5: [1], 6: [0, 2]}  # step -> envs starting a new episode before acting
 BLIND = pytest.mark.filterwarnings("ignore:no observation.images")
+"""State-only clients (``blind=True``): black images, said once."""
 ACTION_ATOL = 1e-6
 """Client -> libero server -> client vs in-process (batched) ``act``: measured max |diff|
 2.4e-7 over 3 policies x 3 observation sequences; the raw protocol measures the same 2.4e-7
@@ -128,11 +129,11 @@ def test_libero_round_trip_equals_in_process_inference(chunked_mlp, bc_data):
     obs_seq = env_like_obs(bc_data)
     local = drive(chunked_mlp, obs_seq)
     with start_server(chunked_mlp, convention="libero") as server:
-        soft = OpenVLAOFTRemotePolicy(server.url, send_obs=True, binarize_gripper=False)
+        soft = OpenVLAOFTRemotePolicy(server.url, send_obs=True, binarize_gripper=False, blind=True)
         remote = drive(soft, obs_seq)
         assert soft.sessions and server.service.n_sessions == B  # send_obs: sessions on
         assert soft.health()["convention"] == "libero"
-        hard = OpenVLAOFTRemotePolicy(server.url, send_obs=True)  # binarize_gripper=True
+        hard = OpenVLAOFTRemotePolicy(server.url, send_obs=True, blind=True)  # binarised
         binarised = drive(hard, obs_seq)
     assert soft.requests == 12  # chunk 4, 11 steps with resets (as the raw round trip)
     np.testing.assert_allclose(remote, local, rtol=0, atol=ACTION_ATOL)
@@ -145,7 +146,7 @@ def test_libero_round_trip_equals_in_process_inference(chunked_mlp, bc_data):
 def test_body_lacking_a_feature_is_a_one_line_400(chunked_mlp, bc_data):
     obs = env_like_obs(bc_data)[0]
     with start_server(chunked_mlp, convention="libero") as server:
-        client = OpenVLAOFTRemotePolicy(server.url, n_envs=B)  # send_obs=False: OFT's body
+        client = OpenVLAOFTRemotePolicy(server.url, n_envs=B, blind=True)  # OFT's body
         with pytest.raises(RemotePolicyError) as err:
             client.act(obs)
         body = {"state": libero_state(obs["observation.state"][0]), "instruction": ""}
@@ -194,7 +195,9 @@ def test_images_are_unrotated_and_extra_observations_pass_through():
     }
     Recorder.seen.clear()
     with start_server(Recorder(), convention="libero") as server:
-        client = OpenVLAOFTRemotePolicy(server.url, send_obs=True, binarize_gripper=False)
+        client = OpenVLAOFTRemotePolicy(
+            server.url, send_obs=True, binarize_gripper=False, blind=True
+        )
         action = client.act(obs)
     seen = Recorder.seen[0]
     assert set(seen) == set(obs)  # no wrist image: the policy does not read one
