@@ -52,6 +52,7 @@ def check_plugins(cfg: Config) -> None:
         f"one demo file cannot serve the suite '{cfg.task.name}'; pick one task",
     )
     _check_checkpoints(cfg, tasks)
+    _check_trainable_inputs(cfg, tasks)
     external = cfg.algo.finetune == "external"
     check(
         cfg.stages == 0 or trainable(cfg.policy.type) or external,
@@ -128,6 +129,24 @@ def _check_checkpoints(cfg: Config, tasks: tuple[str, ...]) -> None:
     for t in tasks:
         path = cfg.policy.checkpoint_for(t)
         check(Path(path).is_dir(), "policy.checkpoint", f"no checkpoint at '{path}'")
+
+
+def _check_trainable_inputs(cfg: Config, tasks: tuple[str, ...]) -> None:
+    """Stages train in-process on state-only data: a checkpoint that reads images cannot."""
+    ckpt = cfg.policy.checkpoint
+    if ckpt is None or (cfg.stages == 0 and not cfg.arms) or cfg.algo.finetune == "external":
+        return
+    from crest_train.policies.conventions import checkpoint_input_features
+
+    for t in tasks:
+        features = checkpoint_input_features(cfg.policy.checkpoint_for(t))
+        images = [k for k, f in features.items() if str(f.get("type", "")).upper() == "VISUAL"]
+        check(
+            not images,
+            "stages",
+            f"the checkpoint reads images ({', '.join(images)}); stages train in-process on "
+            "state-only data: use stages=0 (audit only) or algo.finetune=external",
+        )
 
 
 def arm_algo(shared: AlgoConfig, arm: ArmConfig) -> AlgoConfig:

@@ -1,5 +1,6 @@
-# An OpenVLA-OFT deploy server (POST /act, LIBERO conventions). Images are black on the
-# state-only default tasks; set policy.instruction to the task's language.
+# An OpenVLA-OFT deploy server (POST /act, LIBERO conventions). The run renders agentview and
+# wrist (task.cameras, at task.image_size: 256 by default, OFT's eval size) and sends the task's
+# language (LIBERO's, or policy.instruction when given) in every request.
 # Our own server in OFT's convention (`python -m crest_train.policies.serve --convention libero`)
 # can stand in for it: state policies need policy.send_obs=true (observation.* arrays beyond
 # OFT's body); policy.binarize_gripper=false keeps the served gripper command as it is.
