@@ -41,6 +41,26 @@ SMALL_AUDIT = [
 ]
 
 
+TINY_AUDIT = [
+    "+experiment=audit",
+    "audit=thin",
+    "demos.n_train=1",
+    "demos.n_audit=1",
+    "audit.phases=[0.75]",
+    "audit.sigmas=[0.03]",
+    "audit.auc_upper=0.03",
+    "audit.n_seeds=1",
+    "audit.buffer_steps=3",
+    "audit.official_starts=1",
+    "audit.oracles=[]",
+    "audit.n_envs=2",
+    "wandb.mode=disabled",
+    "progress=false",
+]
+"""The smallest audit-only run: one phase of one audit demo, one noise seed, one official start
+(LIBERO tests: each rendered step costs ~70 ms per camera)."""
+
+
 def crest_command(*overrides: str, flags=()) -> list[str]:
     """The command line of a run with these overrides (and Hydra ``flags`` such as ``-m``)."""
     return [sys.executable, "-m", "crest_train", *flags, *overrides]

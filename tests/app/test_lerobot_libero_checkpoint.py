@@ -26,23 +26,7 @@ SIZE = 64
 REPO = "crest_train/libero_object_0_lerobot_libero"
 LEROBOT_KEYS = ("observation.images.image", "observation.images.image2", "observation.state")
 
-AUDIT = [
-    "+experiment=audit",
-    f"task={TASK}",
-    "audit=thin",
-    "demos.n_train=1",
-    "demos.n_audit=1",
-    "audit.phases=[0.75]",
-    "audit.sigmas=[0.03]",
-    "audit.auc_upper=0.03",
-    "audit.n_seeds=1",
-    "audit.buffer_steps=3",
-    "audit.official_starts=1",
-    "audit.oracles=[]",
-    "audit.n_envs=2",
-    "wandb.mode=disabled",
-    "progress=false",
-]
+AUDIT = [*runs.TINY_AUDIT, f"task={TASK}"]
 """Tiny-budget audit overrides (as ``test_oft_cli``); no camera or convention flag."""
 
 

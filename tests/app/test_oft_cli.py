@@ -29,23 +29,10 @@ OFFICIAL_SEED = 100_000
 """``audit.official_seed`` default: LIBERO's official initial state 0."""
 
 OVERRIDES = [
-    "+experiment=audit",
+    *runs.TINY_AUDIT,
     f"task={TASK}",
     "policy=openvla_oft_remote",
     f"task.image_size={SIZE}",
-    "audit=thin",
-    "demos.n_train=1",
-    "demos.n_audit=1",
-    "audit.phases=[0.75]",
-    "audit.sigmas=[0.03]",
-    "audit.auc_upper=0.03",
-    "audit.n_seeds=1",
-    "audit.buffer_steps=3",
-    "audit.official_starts=1",
-    "audit.oracles=[]",
-    "audit.n_envs=2",
-    "wandb.mode=disabled",
-    "progress=false",
 ]
 
 

@@ -1,4 +1,8 @@
-"""The default policy trained by BC on scripted lift demos reaches >= 90% on held-out seeds."""
+"""The default policy trained by BC on scripted lift demos reaches >= 90% on held-out seeds.
+
+A re-measurement (~130 s: 40 demos, 3000 BC steps, 50 rollouts), marked ``measure`` to keep CI
+within its time: ``uv run pytest -m measure tests/policies/test_bc_lift.py``.
+"""
 
 import pytest
 
@@ -11,7 +15,7 @@ from crest_train.policies.bc import train_bc
 from crest_train.tasks import make_env, make_expert
 
 
-@pytest.mark.slow
+@pytest.mark.measure
 def test_crest_mlp_official_start_success_on_50_heldout_seeds():
     demos = generate_demos(
         lambda: make_env("lift"), make_expert("lift"), 40, seed=0, progress=False
