@@ -153,7 +153,10 @@ class Runner:
             self._done_with(tr)
 
     def base_policies(self) -> dict:
-        """Every task's stage-0 policy (``algos.pretrain.base_policy``); records BC's cost."""
+        """Every task's stage-0 policy (``algos.pretrain.base_policy``); records BC's cost.
+
+        A policy behind a server is probed once here, before any of its rollouts.
+        """
         from crest_train.algos.pretrain import base_policy
 
         out = {}
@@ -172,6 +175,7 @@ class Runner:
             record = tr.dir / "checkpoints" / "0_base.train.json"
             if record.exists() and not self.cfg.policy.checkpoint:
                 self.info.setdefault("base_training", {})[t] = json.loads(record.read_text())
+            self._done_with(tr)
         return out
 
     def policy_reached(self, policies: dict) -> None:
