@@ -64,7 +64,8 @@ def test_checkpoint_served_in_oft_convention_audits_like_in_process(tmp_path, au
     from crest_train.policies.serve import start_server
 
     ckpt, local = audited_checkpoint
-    oft = ["+experiment=audit", "policy=openvla_oft_remote"]
+    # the MLP reads no image: render none (the client then sends OFT's black frames)
+    oft = ["+experiment=audit", "policy=openvla_oft_remote", "task.cameras=[]"]
     with start_server(str(ckpt), convention="libero") as server:
         url = f"policy.url={server.url}"
         remote = _run(
@@ -75,8 +76,9 @@ def test_checkpoint_served_in_oft_convention_audits_like_in_process(tmp_path, au
     assert _outcomes(remote) == _outcomes(local)
     policies = {r["policy_id"] for r in remote if not r["kind"].startswith("oracle")}
     assert policies == {f"openvla_oft_remote@{server.url}"}
-    line = err.strip().splitlines()[-1]
-    assert line.startswith(f"crest_train: server at {server.url} refused /act: HTTP 400: ")
+    line = err.strip().splitlines()[-1]  # the probe, before any rollout
+    assert line.startswith("crest_train: policy.url: ")
+    assert f"server at {server.url} refused /act: HTTP 400: " in line
     assert "needs observation.environment_state" in line and "send_obs=true" in line
 
 
@@ -84,4 +86,5 @@ def test_untrainable_policy_with_stages_is_refused(tmp_path):
     cmd = [sys.executable, "-m", "crest_train", "policy=zero", f"hydra.run.dir={tmp_path}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=300)
     assert proc.returncode == 2
-    assert "policy 'zero' cannot be trained; use stages=0" in proc.stderr
+    assert "policy 'zero' cannot be trained here; use stages=0 (audit only)" in proc.stderr
+    assert "algo.finetune=external" in proc.stderr
