@@ -31,6 +31,16 @@ def one_line_error(proc) -> str:
     return lines[0]
 
 
+def checkpoint_dir(tmp_path, images: dict):
+    """A checkpoint directory as LeRobot writes its ``config.json``: a 9-D state + ``images``."""
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    features = {"observation.state": {"type": "STATE", "shape": [9]}}
+    features |= {key: {"type": "VISUAL", "shape": shape} for key, shape in images.items()}
+    (ckpt / "config.json").write_text(json.dumps({"type": "act", "input_features": features}))
+    return ckpt
+
+
 @pytest.fixture(scope="module")
 def earlier_run(tmp_path_factory):
     """A finished tiny audit: its run dir and the bytes of its rows."""
@@ -56,13 +66,7 @@ def test_non_positive_image_size_is_a_config_error(tmp_path):
 
 
 def test_checkpoint_of_no_convention_names_the_feature(tmp_path):
-    ckpt = tmp_path / "ckpt"
-    ckpt.mkdir()
-    features = {
-        "observation.state": {"type": "STATE", "shape": [9]},
-        "observation.depth": {"type": "VISUAL", "shape": [1, 64, 64]},
-    }
-    (ckpt / "config.json").write_text(json.dumps({"type": "act", "input_features": features}))
+    ckpt = checkpoint_dir(tmp_path, {"observation.depth": [1, 64, 64]})
     proc = runs.run_crest(
         *AUDIT,
         "policy=crest_mlp",
@@ -142,13 +146,7 @@ def test_a_file_recorded_elsewhere_is_audited_in_its_own_env(tmp_path):
 
 def test_stages_on_an_image_checkpoint_are_refused_at_composition(tmp_path):
     """In-process stages train on state-only data (#17 brings images): refused up front."""
-    ckpt = tmp_path / "ckpt"
-    ckpt.mkdir()
-    features = {
-        "observation.state": {"type": "STATE", "shape": [9]},
-        "observation.images.agentview": {"type": "VISUAL", "shape": [3, 32, 32]},
-    }
-    (ckpt / "config.json").write_text(json.dumps({"type": "act", "input_features": features}))
+    ckpt = checkpoint_dir(tmp_path, {"observation.images.agentview": [3, 32, 32]})
     proc = runs.run_crest(
         "+experiment=smoke", f"policy.checkpoint={ckpt}", f"hydra.run.dir={tmp_path / 'r'}", rc=2
     )
