@@ -136,10 +136,14 @@ def _check_trainable_inputs(cfg: Config, tasks: tuple[str, ...]) -> None:
     ckpt = cfg.policy.checkpoint
     if ckpt is None or (cfg.stages == 0 and not cfg.arms) or cfg.algo.finetune == "external":
         return
+    from crest_train.errors import InputError
     from crest_train.policies.conventions import checkpoint_input_features
 
     for t in tasks:
-        features = checkpoint_input_features(cfg.policy.checkpoint_for(t))
+        try:
+            features = checkpoint_input_features(cfg.policy.checkpoint_for(t))
+        except InputError:  # no readable config.json: loading it names the problem
+            continue
         images = [k for k, f in features.items() if str(f.get("type", "")).upper() == "VISUAL"]
         check(
             not images,
