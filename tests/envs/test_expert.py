@@ -28,6 +28,7 @@ def test_make_expert_unknown():
         make_expert("foo")
 
 
+@pytest.mark.measure  # a 50-seed re-measurement (experiments/experts.md): -m measure
 def test_expert_clean_50_seeds(lift_env):
     rate, length = run_expert(lift_env, range(50))
     print(f"clean expert success {rate:.2f}, mean length {length:.1f} steps")
