@@ -29,7 +29,7 @@ import numpy as np
 
 from crest_train.config import Config
 from crest_train.plugins import arm_algos, task_names
-from crest_train.provenance import code_version, config_hash, save_config
+from crest_train.provenance import code_version, config_hash, render_provenance, save_config
 from crest_train.taskrun import TaskRun, images_off, make_task_env, task_view
 
 
@@ -47,6 +47,10 @@ class Runner:
             for t in names
         }
         self.info["views"] = {t: asdict(tr.view) for t, tr in self.tasks.items()}
+        cameras = any(tr.view.cameras for tr in self.tasks.values())
+        self.common.update(render_provenance(cfg, cameras))
+        if cameras:
+            self.info["render"] = cfg.task.render.flags()
 
     def _task_run(self, task: str, task_dir: Path) -> TaskRun:
         """A task's part of the run: its view, its env factories (the demo file's env if any)."""
@@ -62,7 +66,12 @@ class Runner:
         return TaskRun(
             task,
             task_dir,
-            functools.partial(env, cameras=view.cameras, image_size=view.image_size),
+            functools.partial(
+                env,
+                cameras=view.cameras,
+                image_size=view.image_size,
+                render=cfg.task.render.flags(),
+            ),
             view=view,
             make_state_env=env,
         )
@@ -274,6 +283,7 @@ class Runner:
             policy = result.policy
             if policy is not None:
                 policy.save(ckpt)
+                self._record_render(tr, ckpt, policy)
             if result.data:
                 ckpt.parent.mkdir(parents=True, exist_ok=True)
                 np.savez(ckpt.with_suffix(".data.npz"), **result.data)
@@ -281,6 +291,14 @@ class Runner:
             budget_path.write_text(json.dumps({"budget": result.budget, "info": result.info}))
         budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
         return policy, budget
+
+    def _record_render(self, tr: TaskRun, ckpt: Path, policy) -> None:
+        """``render.json`` beside a stage checkpoint whose policy reads the task's images."""
+        from crest_train.provenance import write_render_record
+
+        features = getattr(getattr(policy, "config", None), "input_features", None) or {}
+        cameras = [c for c in tr.view.cameras if f"observation.images.{c}" in features]
+        write_render_record(ckpt, cameras, tr.view.image_size, self.cfg.task.render.flags())
 
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()

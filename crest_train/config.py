@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
 
+_IMAGE_PREFIX = "observation.images."
+
 
 def check(cond: bool, field_name: str, msg: str) -> None:
     """Raise ``ValueError("config error: <field_name>: <msg>")`` unless ``cond``."""
@@ -25,6 +27,33 @@ def check(cond: bool, field_name: str, msg: str) -> None:
 def check_name(group: str, name: str, known: list[str]) -> None:
     """A config error unless ``name`` is one of ``known`` (the message lists them)."""
     check(name in known, f"{group}", f"unknown {group} '{name}'; known: {', '.join(known)}")
+
+
+RENDER_FLAGS = ("reflections", "shadows", "skybox")
+"""MuJoCo scene flags a run can turn off (``mjRND_REFLECTION``, ``mjRND_SHADOW``,
+``mjRND_SKYBOX``)."""
+
+
+@dataclass
+class RenderConfig:
+    """How camera images are rendered; the defaults keep robosuite's look.
+
+    robosuite's reflective floor and table cost about half of a render on a CPU box
+    (``benchmarks/RESULTS.md``). The settings are recorded in every row (``render``) and beside
+    a checkpoint trained here (``render.json``): a policy is audited under the settings it was
+    trained with, and a checkpoint whose recorded settings differ stops the run unless
+    ``allow_mismatch``.
+    """
+
+    reflections: bool = True
+    shadows: bool = True
+    skybox: bool = True
+    allow_mismatch: bool = False
+    """Audit a checkpoint under other render settings than the ones it records."""
+
+    def flags(self) -> dict[str, bool]:
+        """``{reflections, shadows, skybox}`` as bools (what the env applies)."""
+        return {k: bool(getattr(self, k)) for k in RENDER_FLAGS}
 
 
 @dataclass
@@ -53,6 +82,8 @@ class TaskConfig:
     """Side of the square camera images, pixels. None: a checkpoint's image shape, else the
     observation convention's (256 for ``lerobot_libero`` and ``openvla_oft``: what their LIBERO
     evals render; OFT's server resizes to 224), else 128."""
+    render: RenderConfig = field(default_factory=RenderConfig)
+    """Renderer settings of the camera images (reflections, shadows, skybox)."""
 
     def __post_init__(self) -> None:
         check(bool(self.name), "task", "must name a task or a suite")
@@ -126,6 +157,11 @@ class PolicyConfig:
     ``observation.images.image`` / ``image2``, 180-degree turned, 8-D state) or ``openvla_oft``
     (OFT's LIBERO eval). ``auto``: read off a checkpoint's ``input_features`` where unambiguous,
     ``openvla_oft`` for ``openvla_oft_remote``, else ``crest``."""
+    inputs: list[str] | None = None
+    """Observation keys a policy trained here reads (``observation.state``,
+    ``observation.environment_state``, ``observation.images.<camera>``). None: the proprio state
+    and every rendered camera when the task renders cameras (a vision policy finds the objects in
+    its images), else the proprio and object state."""
 
     def __post_init__(self) -> None:
         from pathlib import Path
@@ -140,6 +176,17 @@ class PolicyConfig:
             )
         if self.type in ("remote", "openvla_oft_remote"):
             check(bool(self.url), "policy.url", f"policy '{self.type}' needs policy.url")
+        if self.inputs is not None:
+            known = ("observation.state", "observation.environment_state")
+            bad = [k for k in self.inputs if k not in known and not k.startswith(_IMAGE_PREFIX)]
+            check(
+                not bad and bool(self.inputs),
+                "policy.inputs",
+                f"unknown observation key(s) {bad}; known: {', '.join(known)}, "
+                "observation.images.<camera>"
+                if bad
+                else "must name at least one observation key",
+            )
 
     def checkpoint_for(self, task: str) -> str:
         """The checkpoint directory of ``task`` (``%task%`` in ``checkpoint`` is replaced)."""

@@ -53,6 +53,7 @@ def check_plugins(cfg: Config) -> None:
     )
     _check_checkpoints(cfg, tasks)
     _check_trainable_inputs(cfg, tasks)
+    _check_render(cfg, tasks)
     external = cfg.algo.finetune == "external"
     check(
         cfg.stages == 0 or trainable(cfg.policy.type) or external,
@@ -132,24 +133,57 @@ def _check_checkpoints(cfg: Config, tasks: tuple[str, ...]) -> None:
 
 
 def _check_trainable_inputs(cfg: Config, tasks: tuple[str, ...]) -> None:
-    """Stages train in-process on state-only data: a checkpoint that reads images cannot."""
+    """Stages train in-process on our observation keys.
+
+    An image checkpoint of another observation convention (``lerobot_libero``, ...) cannot be
+    fine-tuned here.
+    """
     ckpt = cfg.policy.checkpoint
     if ckpt is None or (cfg.stages == 0 and not cfg.arms) or cfg.algo.finetune == "external":
         return
     from crest_train.errors import InputError
-    from crest_train.policies.conventions import checkpoint_input_features
+    from crest_train.policies.conventions import checkpoint_input_features, detect
 
     for t in tasks:
+        path = cfg.policy.checkpoint_for(t)
         try:
-            features = checkpoint_input_features(cfg.policy.checkpoint_for(t))
+            features = checkpoint_input_features(path)
         except InputError:  # no readable config.json: loading it names the problem
             continue
         images = [k for k, f in features.items() if str(f.get("type", "")).upper() == "VISUAL"]
+        convention = cfg.policy.obs_convention
+        if convention == "auto":
+            convention = detect(features, path) or "crest"
         check(
-            not images,
+            not images or convention == "crest",
             "stages",
-            f"the checkpoint reads images ({', '.join(images)}); stages train in-process on "
-            "state-only data: use stages=0 (audit only) or algo.finetune=external",
+            f"the checkpoint reads images ({', '.join(images)}) in the '{convention}' "
+            "convention; stages train in-process on our observation keys: use stages=0 "
+            "(audit only) or algo.finetune=external",
+        )
+
+
+def _check_render(cfg: Config, tasks: tuple[str, ...]) -> None:
+    """A checkpoint trained here on images is audited under the render flags it records."""
+    if cfg.policy.checkpoint is None or cfg.task.render.allow_mismatch:
+        return
+    from crest_train.provenance import RENDER_RECORD, read_render_record
+
+    want = cfg.task.render.flags()
+    for t in tasks:
+        path = cfg.policy.checkpoint_for(t)
+        record = read_render_record(path)
+        if record is None:
+            continue
+        diff = {k: v for k, v in record["render"].items() if want.get(k) != v}
+        check(
+            not diff,
+            "task.render",
+            f"{path}/{RENDER_RECORD} records images rendered with "
+            + ", ".join(f"{k}={v}" for k, v in diff.items())
+            + "; set "
+            + " ".join(f"task.render.{k}={str(v).lower()}" for k, v in diff.items())
+            + " or task.render.allow_mismatch=true",
         )
 
 

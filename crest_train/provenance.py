@@ -8,7 +8,7 @@ import subprocess
 from dataclasses import asdict
 from pathlib import Path
 
-from crest_train.config import Config
+from crest_train.config import Config, RenderConfig
 
 ROW_NEUTRAL = ("progress", "wandb", "arms")
 """Top-level config fields that cannot change a row: progress bars, wandb logging, and the list
@@ -44,12 +44,61 @@ def config_hash(cfg: Config) -> str:
     """
     fields = {k: v for k, v in asdict(cfg).items() if k not in ROW_NEUTRAL}
     fields["task"] = {k: v for k, v in fields["task"].items() if k != "fast_step"}
+    # fields added after rows were first written are left out at their defaults, so a run
+    # that does not use them keeps its earlier hash
+    if fields["task"].get("render") == asdict(RenderConfig()):
+        del fields["task"]["render"]
+    if fields["policy"].get("inputs") is None:
+        fields["policy"].pop("inputs", None)
     fields["audit"] = {
         k: v
         for k, v in fields["audit"].items()
         if k not in ("executor", "n_workers", "ray_address")
     }
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def render_provenance(cfg: Config, cameras: bool) -> dict:
+    """The row field ``render`` (the renderer flags) when the run renders cameras, else ``{}``.
+
+    State-only runs add nothing, so their rows stay as they were.
+    """
+    return {"render": cfg.task.render.flags()} if cameras else {}
+
+
+RENDER_RECORD = "render.json"
+"""Beside a checkpoint trained here on images: the cameras, image size and render flags."""
+
+
+def write_render_record(ckpt: Path, cameras, image_size: int, flags: dict) -> None:
+    """Record in ``ckpt/render.json`` how the images a checkpoint was trained on were rendered.
+
+    Only for a policy that reads images (``cameras`` non-empty); nothing is written otherwise.
+    """
+    if not cameras:
+        return
+    record = {"cameras": list(cameras), "image_size": int(image_size), "render": dict(flags)}
+    (Path(ckpt) / RENDER_RECORD).write_text(json.dumps(record, indent=1, sort_keys=True))
+
+
+def read_render_record(ckpt: str | Path) -> dict | None:
+    """A checkpoint's ``render.json`` (None when it has none: trained elsewhere, or on states).
+
+    Raises:
+        InputError: the file exists and is not a JSON object with a ``render`` dict.
+    """
+    path = Path(ckpt) / RENDER_RECORD
+    if not path.is_file():
+        return None
+    from crest_train.errors import InputError
+
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not readable JSON ({exc})") from None
+    if not isinstance(record, dict) or not isinstance(record.get("render"), dict):
+        raise InputError(f"{path}: render: expected an object of render flags")
+    return record
 
 
 def save_config(cfg: Config, path: Path) -> None:

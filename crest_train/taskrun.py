@@ -17,6 +17,22 @@ from crest_train.config import AuditConfig, Config
 DEFAULT_IMAGE_SIZE = 128
 """Side of camera images (pixels) when neither the config nor the convention sets one."""
 
+IMAGE_PREFIX = "observation.images."
+
+
+def policy_inputs(cfg: Config, view: View) -> tuple[str, ...]:
+    """The observation keys a policy trained here reads (its BC and stage data keys).
+
+    ``policy.inputs`` when given; else, with cameras, the proprio state and every camera's
+    image (a vision policy: the objects are found in the images); else the proprio and object
+    state.
+    """
+    if cfg.policy.inputs:
+        return tuple(cfg.policy.inputs)
+    if view.cameras:
+        return ("observation.state", *(IMAGE_PREFIX + c for c in view.cameras))
+    return ("observation.state", "observation.environment_state")
+
 
 def make_task_env(
     task: str,
@@ -25,6 +41,7 @@ def make_task_env(
     cameras: tuple[str, ...] = (),
     image_size: int = DEFAULT_IMAGE_SIZE,
     demo_file: str | None = None,
+    render: dict | None = None,
 ):
     """A fresh env of the task (module-level so it pickles for worker processes).
 
@@ -36,10 +53,14 @@ def make_task_env(
         image_size: side of the square camera images, pixels.
         demo_file: a user's demo file: the env is the one the file records (its controller
             config, robots, control frequency), not the task's default.
+        render: renderer flags of the images (``reflections``, ``shadows``, ``skybox``;
+            None: robosuite's look); only with cameras.
     """
     kwargs: dict = {} if fast_step else {"fast_step": False}
     if cameras:
         kwargs |= {"cameras": tuple(cameras), "camera_size": int(image_size)}
+        if render is not None:
+            kwargs["render"] = dict(render)
     try:
         if demo_file:
             from crest_train.datasets.prepare import make_file_env
@@ -110,8 +131,19 @@ def task_view(cfg: Config, task: str) -> View:
     cameras, size = conventions.cameras_and_size(name, features)
     if p.type == "openvla_oft_remote" and not cameras:
         cameras = ("agentview", "wrist")
+    read = [k.removeprefix(IMAGE_PREFIX) for k in p.inputs or () if k.startswith(IMAGE_PREFIX)]
     if t.cameras is not None:
         cameras = tuple(t.cameras)
+    elif read and not cameras:
+        cameras = tuple(read)
+    unseen = [c for c in read if c not in cameras]
+    if unseen:
+        from crest_train.errors import InputError
+
+        raise InputError(
+            f"policy.inputs: {', '.join(IMAGE_PREFIX + c for c in unseen)} is not rendered "
+            f"(task.cameras={list(cameras)})"
+        )
     size = t.image_size or size or convention.image_size or DEFAULT_IMAGE_SIZE
     horizon = t.horizon or convention.step_limit(task)
     return View(name, tuple(cameras), int(size), int(horizon), detected)
@@ -240,6 +272,8 @@ class TaskRun:
             progress,
             replay=self.replay,
         )
+        if self.view.cameras and _trains_here(cfg):
+            self.train_demos = self.demos_with_images(cfg, progress)
         self.n_envs = a.n_envs
         env0 = self.env0
         with images_off(env0):  # the expert verifies: no policy reads these observations
@@ -260,6 +294,24 @@ class TaskRun:
         self.counts = {**verdict_counts(verdicts), "train_verified": len(self.resets)}
         self.entries = verdict_entries(env0, cands, verdicts)
 
+    def demos_with_images(self, cfg: Config, progress: bool) -> list:
+        """The train demos with the view's camera images, rendered from their states once.
+
+        Cached in ``demo_images.hdf5`` (reused only for the same cameras, size, render flags
+        and demos). Audit demos need none: the audit renders what the policy reads live.
+        """
+        from crest_train.datasets.demo_images import demo_images_cached
+
+        key = {
+            "cameras": list(self.view.cameras),
+            "image_size": int(self.view.image_size),
+            "render": cfg.task.render.flags(),
+            "demos": [[d.name, int(d.length)] for d in self.train_demos],
+        }
+        return demo_images_cached(
+            self.train_demos, self.make_env, self.dir / "demo_images.hdf5", key, progress
+        )
+
     def harvest_reached(self, a: AuditConfig, policy) -> dict:
         """Verify the base policy's own held-out states; plan their audit; returns counts."""
         from crest_train.audit.policy_states import harvest, verify_reached
@@ -279,6 +331,14 @@ class TaskRun:
         ]
         (self.dir / "policy_reached.json").write_text(json.dumps(entries, indent=1))
         return {**verdict_counts(verdicts), "verifier": verifier.policy_id}
+
+
+def _trains_here(cfg: Config) -> bool:
+    """Whether this run trains a policy on the train demos (BC of the base, or stages)."""
+    from crest_train.policies.build import trainable
+
+    base = trainable(cfg.policy.type) and not cfg.policy.checkpoint
+    return base or cfg.stages > 0 or bool(cfg.arms)
 
 
 @contextmanager

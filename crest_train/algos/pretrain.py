@@ -7,16 +7,19 @@ import time
 from pathlib import Path
 
 from crest_train.config import Config
+from crest_train.provenance import write_render_record
 
 
-def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
+def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
     """BC on the train demos (saved to ``ckpt`` with ``<ckpt>.train.json``), or reload it.
 
     Args:
-        cfg: the run's config (``policy`` and ``seed``).
-        train_demos: the train split's demos.
+        cfg: the run's config (``policy``, ``seed``, ``task.render``).
+        train_demos: the train split's demos (with the view's images when it has cameras).
         ckpt: the checkpoint directory (``checkpoints/0_base``); reloaded when it exists.
         progress: show a progress bar.
+        view: what the policy sees (``taskrun.View``): its inputs are
+            ``taskrun.policy_inputs``; a policy that reads images gets ``render.json``.
     """
     from crest_train.datasets.generate import bc_arrays
     from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
@@ -26,7 +29,12 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
     if ckpt.exists():
         return load_policy(str(ckpt))
     t0 = time.time()
-    data = bc_arrays(train_demos, (STATE_KEY, ENV_STATE_KEY))
+    keys = (STATE_KEY, ENV_STATE_KEY)
+    if view is not None:
+        from crest_train.taskrun import policy_inputs
+
+        keys = policy_inputs(cfg, view)
+    data = bc_arrays(train_demos, keys)
     policy = POLICIES.make(cfg.policy.type, data=data, seed=cfg.seed, **cfg.policy.overrides)
     train_bc(
         policy,
@@ -38,12 +46,16 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool):
         progress=progress,
     )
     policy.save(ckpt)
+    cameras = [k.removeprefix("observation.images.") for k in keys if "images." in k]
+    if cameras:
+        write_render_record(ckpt, cameras, view.image_size, cfg.task.render.flags())
     record = {
         "train_time_s": time.time() - t0,
         "bc_steps": cfg.policy.bc_steps,
         "batch_size": cfg.policy.batch_size,
         "frames": int(data["action"].shape[0]),
         "demos": len(train_demos),
+        "inputs": list(keys),
     }
     ckpt.with_suffix(".train.json").write_text(json.dumps(record))
     return policy
@@ -87,6 +99,6 @@ def base_policy(
 
         return wrap(load_policy(p.checkpoint_for(task)), convention, instruction)
     if trainable(p.type):
-        return train_base(cfg, train_demos, task_dir / "checkpoints" / "0_base", progress)
+        return train_base(cfg, train_demos, task_dir / "checkpoints" / "0_base", progress, view)
     blind = cfg.task.cameras is not None and not cfg.task.cameras  # task.cameras=[]
     return fixed_policy(p, envs, cfg.audit.n_envs, instruction=instruction, blind=blind)

@@ -320,6 +320,7 @@ def make_file_env(
     cameras: tuple[str, ...] = (),
     camera_size: int | tuple[int, int] = 128,
     fast_step: bool = True,
+    render: dict | None = None,
 ):
     """The env a demo file records (``check_file_env``), with the run's overrides.
 
@@ -335,6 +336,8 @@ def make_file_env(
         cameras: cameras rendered into every observation (empty: state only).
         camera_size: image side (or (height, width)), pixels.
         fast_step: step through ``envs.fast_step`` (bitwise the stock loop).
+        render: renderer flags of the camera images (``reflections``, ``shadows``,
+            ``skybox``; None: robosuite's look).
 
     Raises:
         InputError: the file's env cannot be reproduced here (one line naming file and field).
@@ -350,6 +353,8 @@ def make_file_env(
     overrides: dict = {"fast_step": fast_step}
     if cameras:
         overrides |= {"cameras": tuple(cameras), "camera_size": camera_size}
+        if render is not None:
+            overrides["render"] = dict(render)
     if horizon:
         overrides["horizon"] = int(horizon)
     if not libero:

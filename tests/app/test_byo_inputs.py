@@ -144,12 +144,22 @@ def test_a_file_recorded_elsewhere_is_audited_in_its_own_env(tmp_path):
     assert "## Demo file replay" in (run_dir / "report.md").read_text()
 
 
-def test_stages_on_an_image_checkpoint_are_refused_at_composition(tmp_path):
-    """In-process stages train on state-only data (#17 brings images): refused up front."""
-    ckpt = checkpoint_dir(tmp_path, {"observation.images.agentview": [3, 32, 32]})
+def test_stages_on_an_image_checkpoint_of_another_convention_are_refused(tmp_path):
+    """In-process stages train on our keys: a LeRobot-LIBERO image checkpoint is refused up
+    front (our own image checkpoints train in-process since #17)."""
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    features = {"observation.state": {"type": "STATE", "shape": [8]}}
+    for key in ("observation.images.image", "observation.images.image2"):
+        features[key] = {"type": "VISUAL", "shape": [3, 256, 256]}
+    (ckpt / "config.json").write_text(json.dumps({"type": "act", "input_features": features}))
     proc = runs.run_crest(
-        "+experiment=smoke", f"policy.checkpoint={ckpt}", f"hydra.run.dir={tmp_path / 'r'}", rc=2
+        "+experiment=smoke",
+        "task=libero_object/0",
+        f"policy.checkpoint={ckpt}",
+        f"hydra.run.dir={tmp_path / 'r'}",
+        rc=2,
     )
     line = one_line_error(proc)
-    assert "stages" in line and "observation.images.agentview" in line
+    assert "stages" in line and "observation.images.image" in line and "lerobot_libero" in line
     assert not (tmp_path / "r" / "rows.jsonl").exists()
