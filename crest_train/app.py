@@ -294,7 +294,7 @@ class Runner:
 
     def _record_render(self, tr: TaskRun, ckpt: Path, policy) -> None:
         """``render.json`` beside a stage checkpoint whose policy reads the task's images."""
-        from crest_train.provenance import write_render_record
+        from crest_train.policies.render_record import write_render_record
 
         features = getattr(getattr(policy, "config", None), "input_features", None) or {}
         cameras = [c for c in tr.view.cameras if f"observation.images.{c}" in features]

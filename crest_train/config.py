@@ -440,12 +440,42 @@ class Config:
         )
         names = [arm.name for arm in self.arms]
         check(len(set(names)) == len(names), "arms", f"repeated arm in {names}")
+        self._vision_default()
         check(
             self.policy.type != "expert" or self.audit.executor == "serial",
             "audit.executor",
             f"policy 'expert' reads the envs it acts in: use audit.executor=serial, not "
             f"'{self.audit.executor}'",
         )
+
+    def _vision_default(self) -> None:
+        """With cameras, the default policy (``crest_mlp``, no overrides) is the vision preset.
+
+        ``task.cameras=[...]`` alone then trains ``conf/policy/crest_mlp_vision.yaml``'s
+        encoder and chunks of 8 (it renders one step in 8) on the proprio state and the
+        images; the filled-in values are in the run's ``config.json``. Any
+        ``policy.overrides`` (``policy.overrides.chunk_size=1``), ``policy.inputs`` or a
+        checkpoint leaves the policy as configured.
+        """
+        p = self.policy
+        if not self.task.cameras or p.type != "crest_mlp" or p.overrides or p.inputs:
+            return
+        if p.checkpoint:
+            return
+        preset = _policy_preset("crest_mlp_vision")
+        p.overrides = dict(preset["overrides"])
+        if p.batch_size == PolicyConfig.batch_size:
+            p.batch_size = int(preset["batch_size"])
+
+
+def _policy_preset(name: str) -> dict:
+    """The fields of ``conf/policy/<name>.yaml`` (its ``defaults`` list left out)."""
+    from pathlib import Path
+
+    import yaml
+
+    path = Path(__file__).parent / "conf" / "policy" / f"{name}.yaml"
+    return {k: v for k, v in yaml.safe_load(path.read_text()).items() if k != "defaults"}
 
 
 def register_configs(algo_schemas: dict[str, type] | None = None) -> None:

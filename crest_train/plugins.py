@@ -167,7 +167,7 @@ def _check_render(cfg: Config, tasks: tuple[str, ...]) -> None:
     """A checkpoint trained here on images is audited under the render flags it records."""
     if cfg.policy.checkpoint is None or cfg.task.render.allow_mismatch:
         return
-    from crest_train.provenance import RENDER_RECORD, read_render_record
+    from crest_train.policies.render_record import RENDER_RECORD, read_render_record
 
     want = cfg.task.render.flags()
     for t in tasks:

@@ -66,41 +66,6 @@ def render_provenance(cfg: Config, cameras: bool) -> dict:
     return {"render": cfg.task.render.flags()} if cameras else {}
 
 
-RENDER_RECORD = "render.json"
-"""Beside a checkpoint trained here on images: the cameras, image size and render flags."""
-
-
-def write_render_record(ckpt: Path, cameras, image_size: int, flags: dict) -> None:
-    """Record in ``ckpt/render.json`` how the images a checkpoint was trained on were rendered.
-
-    Only for a policy that reads images (``cameras`` non-empty); nothing is written otherwise.
-    """
-    if not cameras:
-        return
-    record = {"cameras": list(cameras), "image_size": int(image_size), "render": dict(flags)}
-    (Path(ckpt) / RENDER_RECORD).write_text(json.dumps(record, indent=1, sort_keys=True))
-
-
-def read_render_record(ckpt: str | Path) -> dict | None:
-    """A checkpoint's ``render.json`` (None when it has none: trained elsewhere, or on states).
-
-    Raises:
-        InputError: the file exists and is not a JSON object with a ``render`` dict.
-    """
-    path = Path(ckpt) / RENDER_RECORD
-    if not path.is_file():
-        return None
-    from crest_train.errors import InputError
-
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not readable JSON ({exc})") from None
-    if not isinstance(record, dict) or not isinstance(record.get("render"), dict):
-        raise InputError(f"{path}: render: expected an object of render flags")
-    return record
-
-
 def save_config(cfg: Config, path: Path) -> None:
     """The resolved config as JSON (``config.json`` in the run dir; the report reads its bounds)."""
     record = {**asdict(cfg), "algo_class": type(cfg.algo).__name__}

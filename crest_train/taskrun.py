@@ -20,20 +20,6 @@ DEFAULT_IMAGE_SIZE = 128
 IMAGE_PREFIX = "observation.images."
 
 
-def policy_inputs(cfg: Config, view: View) -> tuple[str, ...]:
-    """The observation keys a policy trained here reads (its BC and stage data keys).
-
-    ``policy.inputs`` when given; else, with cameras, the proprio state and every camera's
-    image (a vision policy: the objects are found in the images); else the proprio and object
-    state.
-    """
-    if cfg.policy.inputs:
-        return tuple(cfg.policy.inputs)
-    if view.cameras:
-        return ("observation.state", *(IMAGE_PREFIX + c for c in view.cameras))
-    return ("observation.state", "observation.environment_state")
-
-
 def make_task_env(
     task: str,
     horizon: int,
@@ -298,7 +284,8 @@ class TaskRun:
         """The train demos with the view's camera images, rendered from their states once.
 
         Cached in ``demo_images.hdf5`` (reused only for the same cameras, size, render flags
-        and demos). Audit demos need none: the audit renders what the policy reads live.
+        and demos: ``datasets.demo_images.demo_images_cached``). Audit demos need none: the
+        audit renders what the policy reads, live.
         """
         from crest_train.datasets.demo_images import demo_images_cached
 
@@ -306,7 +293,6 @@ class TaskRun:
             "cameras": list(self.view.cameras),
             "image_size": int(self.view.image_size),
             "render": cfg.task.render.flags(),
-            "demos": [[d.name, int(d.length)] for d in self.train_demos],
         }
         return demo_images_cached(
             self.train_demos, self.make_env, self.dir / "demo_images.hdf5", key, progress

@@ -25,7 +25,7 @@ LAYERS = [
     {"audit"},
     {"algos"},
     {"plugins", "provenance", "taskrun", "logging_wandb"},
-    {"app", "compare"},
+    {"app", "compare", "train_offline"},
     {"cli"},
     {"__main__"},
 ]

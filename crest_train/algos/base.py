@@ -25,7 +25,10 @@ class StageContext:
         resets: verified states of the TRAIN split (never the audit split).
         make_env: builds a fresh env of the task.
         expert: closed-loop labeller with ``reset()`` and ``action(env) -> (7,)``.
-        demo_data: the BC dataset of the train demos (obs keys, ``action``, indices).
+        demo_data: the BC dataset of the train demos: the policy's observation keys
+            (``demo_keys``: state keys float32 (N, D), camera images uint8 (N, H, W, 3)),
+            ``action`` (N, 7), ``episode_index`` / ``frame_index`` (N,); the stages' new data
+            has the same observation keys.
         seed: root seed of the stage's random draws.
         progress: show progress bars.
         round: the stage's index in the run (1 = first stage after the base policy).
@@ -147,6 +150,10 @@ def stage_context(
 ) -> StageContext:
     """What round ``i`` of ``arm`` may use on one task of a run.
 
+    The demo data holds the observation keys the policy reads (``demo_keys``): an image
+    policy's holds its cameras' images, so ``run.train_demos`` must carry them
+    (``datasets.demo_images``) when it reads any.
+
     Args:
         run: the task's part of the run (``task``, ``dir``, ``make_env``, ``resets``: the
             verified train states, ``train_demos``; a ``crest_train.taskrun.TaskRun``).
@@ -162,7 +169,6 @@ def stage_context(
         command: the run's command line (an external stage builds its re-audit from it).
     """
     from crest_train.datasets.generate import bc_arrays
-    from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
     from crest_train.states.labellers import LABELLERS
     from crest_train.states.verified import RESET_STATES
 
@@ -171,7 +177,7 @@ def stage_context(
         resets=RESET_STATES.get(algo.resets)(run.resets, run.train_demos),
         make_env=run.make_env,
         expert=LABELLERS.get(algo.expert)(run.task, run.train_demos),
-        demo_data=bc_arrays(run.train_demos, (STATE_KEY, ENV_STATE_KEY)),
+        demo_data=bc_arrays(run.train_demos, demo_keys(policy)),
         seed=seed + 1000 * i,
         progress=progress,
         round=i,
@@ -188,8 +194,31 @@ def stage_context(
     return ctx
 
 
+def demo_keys(policy) -> tuple[str, ...]:
+    """The observation keys of a stage's BC data for ``policy``: the inputs it reads, + state.
+
+    A LeRobot policy's ``config.input_features`` keys (state, environment state, camera images
+    ``observation.images.<camera>``, in the config's order), then ``observation.state`` and
+    ``observation.environment_state`` where missing (every demo has them; a residual stage
+    normalises by them, and ``train_bc`` reads only the policy's inputs). Any other policy (a
+    fixed or remote one, none) and a policy reading another observation convention
+    (``policies.conventions.ConventionPolicy``: its inputs are not our keys): those two only.
+    """
+    from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
+    from crest_train.policies.conventions import ConventionPolicy
+
+    state = (STATE_KEY, ENV_STATE_KEY)
+    if isinstance(policy, ConventionPolicy):
+        return state
+    features = getattr(getattr(policy, "config", None), "input_features", None) or {}
+    return (*features, *(k for k in state if k not in features))
+
+
 def previous_data(ckpt_dir, i: int, arm: str) -> dict | None:
-    """The data collected by rounds 1..i-1 of ``arm`` (``<i>_<arm>.data.npz``), or None."""
+    """The data collected by rounds 1..i-1 of ``arm`` (``<i>_<arm>.data.npz``), or None.
+
+    ``np.savez`` keeps every array's dtype: camera images come back uint8 (N, H, W, 3).
+    """
     from crest_train.datasets.generate import concat_bc
 
     files = [ckpt_dir / f"{j}_{arm}.data.npz" for j in range(1, i)]

@@ -51,6 +51,7 @@ class DAgger(ResetStage):
     config = DaggerConfig
 
     aggregate_rounds = True
+    policy_acts = True
 
     def __init__(self, cfg, schedule=None):
         super().__init__(cfg)
@@ -62,7 +63,11 @@ class DAgger(ResetStage):
         self._beta = self.schedule(max(1, ctx.round))
 
     def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
-        """Label = expert; executed = expert with probability beta, else the learner."""
+        """Label = expert; executed = expert with probability beta, else the learner.
+
+        The learner sees the observation as a batch of one (``stack_obs``: state keys float32
+        (1, D), camera images uint8 (1, H, W, 3), the images the stage's env rendered).
+        """
         label = np.asarray(ctx.expert.action(env), dtype=np.float64)
         learner = ctx.policy.act(stack_obs([obs]))[0]
         use_expert = rng.random() < self._beta

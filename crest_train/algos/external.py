@@ -101,22 +101,25 @@ class RecordingEnv:
         else:
             setattr(self._env, name, value)
 
-    def observation(self):
-        """The wrapped env's observation; opens a new segment (an episode starts)."""
-        obs = self._env.observation()
+    def observation(self, images: bool = True):
+        """The wrapped env's observation; opens a new segment (an episode starts).
+
+        ``images=False`` (the shared loop of a state-only policy): the state keys only.
+        """
+        obs = self._env.observation() if images else self._env.observation(images=False)
         seg = Segment(snapshot=self._env.snapshot(), model_xml=self._env.model_xml())
         self.segments.append(seg)
         self._open, self._current = seg, obs
         return obs
 
-    def step(self, action):
-        """Step the wrapped env; inside a segment, record the step."""
+    def step(self, action, images: bool = True):
+        """Step the wrapped env; inside a segment, record the step (``images`` as ``step``'s)."""
         seg = self._open
         if seg is not None:
             seg.obs.append(self._current)
             seg.states.append(np.asarray(self._env.flat_state(), np.float64).copy())
             seg.executed.append(np.asarray(action, np.float64).copy())
-        obs = self._env.step(action)
+        obs = self._env.step(action) if images else self._env.step(action, images=False)
         if seg is not None:
             seg.success.append(False)
             self._current = obs

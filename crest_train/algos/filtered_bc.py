@@ -39,6 +39,7 @@ class FilteredBC(ResetStage):
     config = FilteredBCConfig
 
     expert_labels = False
+    policy_acts = True
 
     def start_episode(self, ctx) -> None:
         """Fresh policy state (action queue) for the episode."""

@@ -7,7 +7,21 @@ import time
 from pathlib import Path
 
 from crest_train.config import Config
-from crest_train.provenance import write_render_record
+from crest_train.policies.render_record import write_render_record
+
+
+def policy_inputs(cfg: Config, view) -> tuple[str, ...]:
+    """The observation keys a policy trained here reads (its BC and stage data keys).
+
+    ``policy.inputs`` when given; else, with cameras (``view.cameras``, the task's
+    ``taskrun.View``), the proprio state and every camera's image (a vision policy: the
+    objects are found in the images); else the proprio and object state.
+    """
+    if cfg.policy.inputs:
+        return tuple(cfg.policy.inputs)
+    if view.cameras:
+        return ("observation.state", *("observation.images." + c for c in view.cameras))
+    return ("observation.state", "observation.environment_state")
 
 
 def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
@@ -19,7 +33,7 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
         ckpt: the checkpoint directory (``checkpoints/0_base``); reloaded when it exists.
         progress: show a progress bar.
         view: what the policy sees (``taskrun.View``): its inputs are
-            ``taskrun.policy_inputs``; a policy that reads images gets ``render.json``.
+            :func:`policy_inputs`; a policy that reads images gets ``render.json``.
     """
     from crest_train.datasets.generate import bc_arrays
     from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
@@ -31,8 +45,6 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
     t0 = time.time()
     keys = (STATE_KEY, ENV_STATE_KEY)
     if view is not None:
-        from crest_train.taskrun import policy_inputs
-
         keys = policy_inputs(cfg, view)
     data = bc_arrays(train_demos, keys)
     policy = POLICIES.make(cfg.policy.type, data=data, seed=cfg.seed, **cfg.policy.overrides)

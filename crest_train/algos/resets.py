@@ -11,6 +11,15 @@ from ``stable_seed(ctx.seed, ...)`` generators; the sigma is drawn from the stag
 the one its action noise comes from, in the same order as before the reset source existed, so
 default configs give the same episodes bitwise. The resets actually run are recorded in
 ``last_resets`` (state_id, sigma, seed, ...), which ``Stage.train`` puts in the info.
+
+Rows hold the observation keys of ``ctx.demo_data`` (the policy's inputs, so the new data
+concatenates with the demos'; every key of the env's observation when the demo data has none):
+state keys float32 (N, D), camera images ``observation.images.<camera>`` uint8 (N, H, W, 3) as
+the env given by ``ctx.make_env`` renders them (the task's cameras: the images the policy sees).
+The env renders its cameras only when something reads them: the rows (the demo data holds an
+image key), the acting policy (DAgger's and filtered BC's, when its inputs hold one), or the
+exports of ``algo.finetune=external``; otherwise its ``cameras`` are switched off for the
+collection (``taskrun.images_off``'s way: the same physics, no renders).
 """
 
 from __future__ import annotations
@@ -21,6 +30,9 @@ from tqdm.auto import tqdm
 from crest_train.algos.base import Stage, StageContext
 from crest_train.states.reset_source import source_from_cfg
 from crest_train.states.seeds import stable_seed
+
+IMAGE_PREFIX = "observation.images."
+"""Camera image keys: ``observation.images.<camera>``, uint8 (H, W, 3) per frame."""
 
 
 class ResetStage(Stage):
@@ -42,6 +54,9 @@ class ResetStage(Stage):
         """Episodes from perturbed resets until ``n_episodes`` or the label budget is spent."""
         cfg = self.cfg
         env = ctx.make_env()
+        self._keys = self.row_keys(ctx)
+        if getattr(env, "cameras", ()) and not self._reads_images(ctx):
+            env.cameras = ()  # no row, policy or export reads them: same physics, no renders
         source = source_from_cfg(cfg, ctx.resets, ctx.seed, ctx.fragility)
         rng = np.random.default_rng(stable_seed(ctx.seed, self.name))
         self.last_resets = []
@@ -92,15 +107,49 @@ class ResetStage(Stage):
     def start_episode(self, ctx: StageContext) -> None:
         """Hook at each episode start (after the expert's reset)."""
 
+    @staticmethod
+    def row_keys(ctx: StageContext) -> tuple[str, ...] | None:
+        """The observation keys the rows keep: the demo data's (None: every key observed)."""
+        keys = tuple(k for k in (ctx.demo_data or {}) if k.startswith("observation."))
+        return keys or None
+
+    _keys: tuple[str, ...] | None = None
+
+    policy_acts = False
+    """Whether ``ctx.policy`` acts on the observations (DAgger, filtered BC; DART: the expert)."""
+
+    def _reads_images(self, ctx: StageContext) -> bool:
+        """Whether the collection reads camera images.
+
+        True for ``algo.finetune=external`` (the exports carry them), when the rows keep an
+        image key, or when the acting policy reads images (its ``config.input_features`` has
+        one, or it has no LeRobot config to tell: a remote policy).
+        """
+        if getattr(self.cfg, "finetune", "inprocess") == "external" or self._keys is None:
+            return True
+        if any(k.startswith(IMAGE_PREFIX) for k in self._keys):
+            return True
+        if not self.policy_acts or ctx.policy is None:
+            return False
+        features = getattr(getattr(ctx.policy, "config", None), "input_features", None)
+        return features is None or any(k.startswith(IMAGE_PREFIX) for k in features)
+
     def _episode(self, ctx, env, horizon: int, rng) -> tuple[dict, bool]:
         obs = env.observation()
-        rows: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+        keys = self._keys if self._keys is not None else tuple(obs)
+        missing = [k for k in keys if k not in obs]
+        if missing:
+            raise ValueError(
+                f"{self.name}: the stage env observes no {', '.join(missing)}, which the demo "
+                f"data (the policy's inputs) has; it observes {', '.join(obs)} (task.cameras?)"
+            )
+        rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         rows["action"] = []
         success = False
         for _ in range(horizon):
             executed, label = self.step_action(ctx, env, obs, rng)
-            for k, v in obs.items():
-                rows[k].append(v)
+            for k in keys:
+                rows[k].append(obs[k])
             rows["action"].append(label)
             obs = env.step(np.clip(executed, -1.0, 1.0))
             if env.success():
@@ -110,8 +159,10 @@ class ResetStage(Stage):
 
     @staticmethod
     def _append(parts: dict, rows: dict, ep: int) -> None:
+        """Add an episode's rows: images uint8 (T, H, W, 3), every other key float32 (T, D)."""
         n = len(rows["action"])
         for k, v in rows.items():
-            parts.setdefault(k, []).append(np.stack(v).astype(np.float32))
+            dtype = np.uint8 if k.startswith(IMAGE_PREFIX) else np.float32
+            parts.setdefault(k, []).append(np.stack(v).astype(dtype))
         parts.setdefault("episode_index", []).append(np.full(n, ep, dtype=np.int64))
         parts.setdefault("frame_index", []).append(np.arange(n, dtype=np.int64))

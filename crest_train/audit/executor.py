@@ -3,9 +3,10 @@
 Every pool holds ``n_envs`` envs of one task, built by a picklable ``make_env`` (e.g.
 ``functools.partial(crest_train.taskrun.make_task_env, task, horizon)``), and offers what
 ``crest_train.audit.rollout.run_batch`` needs (``EnvBackend``): start jobs on envs 0..B-1 and
-step a subset of envs with given actions. The policy stays in the calling process and sees one
-(B, D) batch per control step whatever the pool, so the batches, and therefore the rows, are
-those of the serial path.
+step a subset of envs with given actions (each rendering its cameras or not, as the rollout
+asks: ``images`` flags, see ``run_batch``'s ``render``). The policy stays in the calling process
+and sees one (B, D) batch per control step whatever the pool, so the batches, and therefore the
+rows, are those of the serial path.
 
 Env ``i`` lives on worker ``i % n_workers``, so a partial last batch still spreads over all
 workers. A job that raises or goes unstable inside a worker is an error result for that job
@@ -110,9 +111,16 @@ class WorkerEnvs:
     def __repr__(self) -> str:
         return f"WorkerEnvs({len(self.envs)} envs)"
 
-    def step(self, items: Sequence[tuple[int, np.ndarray, int]]) -> list[StepResult]:
-        """Step each ``(local env index, action, t)``."""
-        return [step_env(self.envs[i], action, t) for i, action, t in items]
+    def step(self, items: Sequence[tuple[int, np.ndarray, int, bool]]) -> list[StepResult]:
+        """Step each ``(local env index, action, t, images)`` (``images``: render the cameras)."""
+        return [step_env(self.envs[i], action, t, images) for i, action, t, images in items]
+
+    def renders(self, items: Sequence = ()) -> list[int]:
+        """Each env's ``renders`` counter (camera images rendered so far; 0 without one).
+
+        ``items`` is unused (every pool call carries a list).
+        """
+        return [int(getattr(env, "renders", 0)) for env in self.envs]
 
     def close(self) -> None:
         """Close every env."""
@@ -157,11 +165,32 @@ class _PoolBase:
         return self._scatter("start", [(i, (job,)) for i, job in enumerate(jobs)])
 
     def step(
-        self, indices: Sequence[int], actions: Sequence[np.ndarray], t: int
+        self,
+        indices: Sequence[int],
+        actions: Sequence[np.ndarray],
+        t: int,
+        images: Sequence[bool] | None = None,
     ) -> list[StepResult]:
-        """Step env ``indices[j]`` with ``actions[j]`` (in parallel across workers)."""
-        items = [(i, (np.asarray(a), t)) for i, a in zip(indices, actions, strict=True)]
+        """Step env ``indices[j]`` with ``actions[j]`` (in parallel across workers).
+
+        ``images[j]``: render env ``indices[j]``'s cameras (None: all do).
+        """
+        flags = [True] * len(indices) if images is None else [bool(f) for f in images]
+        items = [
+            (i, (np.asarray(a), t, f)) for i, a, f in zip(indices, actions, flags, strict=True)
+        ]
         return self._scatter("step", items)
+
+    def renders(self) -> list[int]:
+        """Each env's ``renders`` counter (camera images rendered so far), in env order."""
+        if self.closed:
+            raise RuntimeError(f"{type(self).__name__} is closed")
+        counts = self._call("renders", {w: [] for w in range(self.n_workers)})
+        out = [0] * self.n_envs
+        for w, ids in enumerate(self.layout):
+            for g, count in zip(ids, counts[w], strict=True):
+                out[g] = count
+        return out
 
     def __enter__(self):
         return self

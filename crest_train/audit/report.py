@@ -251,6 +251,11 @@ def inputs_section(info: dict) -> list[str]:
                 f"| {t} | {v['convention']}{how} | {cams} | {size} | {v.get('horizon') or '-'} |"
             )
         out.append("")
+        flags = info.get("render")
+        if flags:
+            off = [k for k, on in flags.items() if not on]
+            look = "robosuite's look" if not off else f"{', '.join(off)} off"
+            out += [f"Images rendered with {look} (`task.render`; in every row as `render`).", ""]
     replay = info.get("demo_replay") or {}
     if replay:
         out += ["## Demo file replay", "", "| task | demos | replayed ok | excluded | max dev |"]

@@ -5,6 +5,17 @@ envs are either a plain list (in this process) or an env pool whose envs live in
 processes or Ray actors (``crest_train.audit.executor``): the loop, the batch composition and
 the policy calls (one per control step, in this process) are the same, so the rows are too.
 
+Images are rendered only where they are read. A policy may say, after each ``act``, which envs'
+images its next ``act`` reads (``needs_images() -> (B,) bool``: a chunking policy whose queue for
+env ``i`` still holds actions reads nothing of env ``i``); those envs step with images, the others
+step state-only (same physics) and their image keys in the next batch are zeros of the right
+shape. Zeros on purpose: a policy that claims not to read an image but does sees black and acts
+differently, which the tests detect. A policy without ``needs_images`` reads every step, and the
+first observation of an episode is always rendered; what nobody reads is never rendered (the
+observations of a job's restore and perturbation, the one after its last step, and every one of
+``run_open_loop``). The rows are bitwise those of rendering every step
+(``run_batch(..., render="every_step")``); ``env.renders`` counts the images rendered.
+
 A job that raises or goes numerically unstable (non-finite qpos, or a MuJoCo instability
 warning: bad qpos / qvel / qacc / ctrl, after which MuJoCo silently resets the state) ends as
 ``status="error"`` with its reason: never a silent success or failure.
@@ -12,6 +23,7 @@ warning: bad qpos / qvel / qacc / ctrl, after which MuJoCo silently resets the s
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -20,12 +32,17 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from crest_train.envs.base import Observation, SimEnv, SimState
+from crest_train.envs.cameras import IMAGE_KEY_PREFIX
 from crest_train.policies.base import Policy
 from crest_train.states.perturbations import PERTURBATIONS
 
 INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
 """MuJoCo warnings that mean the simulation went unstable (``mj_step`` resets the data after
 a bad qpos / qvel / qacc unless autoreset is disabled, so qpos alone would look fine)."""
+
+RENDER_MODES = ("on_query", "every_step")
+"""``run_batch``'s ``render``: images only where the policy's ``needs_images`` says it reads
+them (the default), or at every step (what a policy without ``needs_images`` gets anyway)."""
 
 
 @dataclass(frozen=True)
@@ -75,8 +92,18 @@ class EnvBackend(Protocol):
         """
         ...
 
-    def step(self, indices: Sequence[int], actions: Sequence[np.ndarray], t: int) -> list:
+    def step(
+        self,
+        indices: Sequence[int],
+        actions: Sequence[np.ndarray],
+        t: int,
+        images: Sequence[bool] | None = None,
+    ) -> list:
         """Step env ``indices[j]`` with ``actions[j]`` (control step ``t``).
+
+        ``images[j]``: whether env ``indices[j]``'s observation renders its cameras (None: all
+        do). :func:`run_batch` passes ``images`` only when some entry is False, so a backend
+        of envs without cameras may leave it out.
 
         Returns one :data:`StepResult` per index, in order.
         """
@@ -87,14 +114,24 @@ class EnvBackend(Protocol):
         ...
 
 
-def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
-    env.restore(job.start)
-    clear_instability_warnings(env)
-    if job.family == "none" or job.sigma == 0.0:
-        from crest_train.states.fidelity import no_change
+def _without_images(env: SimEnv):
+    """``env.without_images()`` where the env has it (renders skipped inside), else nothing."""
+    off = getattr(env, "without_images", None)
+    return off() if off is not None else contextlib.nullcontext()
 
-        return env.observation(), no_change(env)
-    measures = PERTURBATIONS.get(job.family)(env, job.sigma, np.random.default_rng(job.noise_seed))
+
+def _start(env: SimEnv, job: Job) -> tuple[Observation, dict]:
+    """Restore, perturb (unrendered: nobody reads those observations), first observation."""
+    with _without_images(env):
+        env.restore(job.start)
+        clear_instability_warnings(env)
+        if job.family == "none" or job.sigma == 0.0:
+            from crest_train.states.fidelity import no_change
+
+            measures = no_change(env)
+        else:
+            rng = np.random.default_rng(job.noise_seed)
+            measures = PERTURBATIONS.get(job.family)(env, job.sigma, rng)
     return env.observation(), measures
 
 
@@ -165,10 +202,21 @@ def start_env(env: SimEnv, job: Job) -> StartResult:
     return o, fields
 
 
-def step_env(env: SimEnv, action: np.ndarray, t: int) -> StepResult:
-    """One control step of ``env``; an exception or instability is an error result."""
+def step_env(env: SimEnv, action: np.ndarray, t: int, images: bool = True) -> StepResult:
+    """One control step of ``env``; an exception or instability is an error result.
+
+    Args:
+        env: the env.
+        action: (7,) action.
+        t: the control step (named in errors).
+        images: render the env's cameras into the observation (False: the state keys only;
+            an env without cameras is stepped as usual).
+    """
     try:
-        o = env.step(action)
+        if images or not getattr(env, "image_keys", ()):
+            o = env.step(action)
+        else:
+            o = env.step(action, images=False)
     except Exception as exc:
         return None, False, f"step {t}: {type(exc).__name__}: {exc}"
     try:
@@ -198,10 +246,22 @@ class LocalEnvs:
         return [start_env(env, job) for env, job in zip(self.envs, jobs, strict=False)]
 
     def step(
-        self, indices: Sequence[int], actions: Sequence[np.ndarray], t: int
+        self,
+        indices: Sequence[int],
+        actions: Sequence[np.ndarray],
+        t: int,
+        images: Sequence[bool] | None = None,
     ) -> list[StepResult]:
-        """Step the given envs one after the other."""
-        return [step_env(self.envs[i], a, t) for i, a in zip(indices, actions, strict=True)]
+        """Step the given envs one after the other (``images``: see :class:`EnvBackend`)."""
+        flags = [True] * len(indices) if images is None else list(images)
+        return [
+            step_env(self.envs[i], a, t, bool(f))
+            for i, a, f in zip(indices, actions, flags, strict=True)
+        ]
+
+    def renders(self) -> list[int]:
+        """Each env's ``renders`` counter (camera images rendered so far; 0 without one)."""
+        return [int(getattr(env, "renders", 0)) for env in self.envs]
 
     def close(self) -> None:
         """Close every env."""
@@ -222,8 +282,34 @@ def as_backend(envs: Sequence[SimEnv] | EnvBackend) -> EnvBackend:
     return LocalEnvs(envs)
 
 
+def images_needed(policy: Policy, n: int) -> np.ndarray:
+    """Which envs' images the policy's next ``act`` reads, bool (n,).
+
+    The policy's ``needs_images()`` when it has one (checked: n bools), else all True.
+
+    Raises:
+        ValueError: ``needs_images()`` did not give n values.
+    """
+    ask = getattr(policy, "needs_images", None)
+    if ask is None:
+        return np.ones(n, dtype=bool)
+    need = np.asarray(ask(), dtype=bool).reshape(-1)
+    if need.shape != (n,):
+        raise ValueError(f"needs_images() gave shape {need.shape} for a batch of {n} envs")
+    return need
+
+
+def _fill_images(obs: Observation, zeros: dict[str, np.ndarray]) -> Observation:
+    """``obs`` with every image key it lacks set to zeros (an env stepped without images)."""
+    missing = {k: v for k, v in zeros.items() if k not in obs}
+    return {**obs, **missing} if missing else obs
+
+
 def run_batch(
-    envs: Sequence[SimEnv] | EnvBackend, policy: Policy, jobs: Sequence[Job]
+    envs: Sequence[SimEnv] | EnvBackend,
+    policy: Policy,
+    jobs: Sequence[Job],
+    render: str = "on_query",
 ) -> list[dict]:
     """Run ``len(jobs) <= len(envs)`` rollouts in lockstep; one outcome dict per job.
 
@@ -232,11 +318,24 @@ def run_batch(
             (``crest_train.audit.executor``: envs stepped in parallel in workers).
         policy: called once per control step on the whole batch (B = ``len(jobs)``), here.
         jobs: ``jobs[i]`` runs on env ``i``.
+        render: ``"on_query"`` (default): after each ``act``, env ``i`` renders its cameras
+            at the next step only where the policy's ``needs_images()`` says the next ``act``
+            reads them; an env stepped without images shows zero images (uint8, the rendered
+            shape) in the next batch; the observation after a job's last step (never read)
+            is not rendered. ``"every_step"``: every observation is rendered (as for a
+            policy without ``needs_images``). Rows are the same either way for a policy
+            whose ``needs_images`` is truthful.
 
     Outcome: the job's key and meta, plus ``success`` (bool, predicate fired before the
     horizon), ``steps`` (int), ``status`` (``ok`` / ``error``), ``error`` (str), ``noise_seed``,
     ``horizon`` and the perturbation's measurements.
+
+    Raises:
+        ValueError: more jobs than envs, an unknown ``render``, or a ``needs_images()`` of
+            the wrong length.
     """
+    if render not in RENDER_MODES:
+        raise ValueError(f"render must be one of {', '.join(RENDER_MODES)}; got {render!r}")
     backend = as_backend(envs)
     if len(jobs) > len(backend):
         raise ValueError(f"{len(jobs)} jobs for {len(backend)} envs")
@@ -251,11 +350,14 @@ def run_batch(
         obs.append(o)
     alive = [o["status"] == "ok" and not o["success"] for o in outs]
     template = next((o for o in obs if o is not None), None)
+    zeros = {
+        k: np.zeros_like(v) for k, v in (template or {}).items() if k.startswith(IMAGE_KEY_PREFIX)
+    }
     policy.reset(n)
     for t in range(max(j.horizon for j in jobs)):
         if not any(alive):
             break
-        batch = stack_obs([o if o is not None else template for o in obs])
+        batch = stack_obs([_fill_images(o if o is not None else template, zeros) for o in obs])
         if hasattr(policy, "set_active"):  # remote policies: no requests for ended episodes
             policy.set_active([alive[i] and t < jobs[i].horizon for i in range(n)])
         actions = policy.act(batch)
@@ -267,9 +369,16 @@ def run_batch(
             idx.append(i)
         if not idx:
             continue
-        for i, (o, success, error) in zip(
-            idx, backend.step(idx, [actions[i] for i in idx], t), strict=True
-        ):
+        acts = [actions[i] for i in idx]
+        need = None
+        if render == "on_query" and zeros:
+            need = images_needed(policy, n)
+            need &= np.array([t + 1 < j.horizon for j in jobs])  # a last obs is never read
+        if need is None or need[idx].all():
+            results = backend.step(idx, acts, t)
+        else:
+            results = backend.step(idx, acts, t, images=[bool(need[i]) for i in idx])
+        for i, (o, success, error) in zip(idx, results, strict=True):
             if o is not None:
                 obs[i] = o
                 outs[i]["steps"] = t + 1
@@ -321,6 +430,7 @@ def run_jobs(
     progress: bool = True,
     done: Callable[[Job], bool] | None = None,
     lanes: bool = False,
+    render: str = "on_query",
 ) -> Iterator[dict]:
     """Run all jobs in batches of ``len(envs)``, yielding outcomes as each batch finishes.
 
@@ -337,13 +447,15 @@ def run_jobs(
             interrupted run had finished.
         lanes: batch as :func:`model_lanes` (each env keeps to one model; the audit's layout)
             instead of consecutive slices of ``jobs``.
+        render: when images are rendered: ``"on_query"`` or ``"every_step"`` (see
+            :func:`run_batch`).
     """
     chunks = model_lanes(jobs, len(envs)) if lanes else list(_chunks(jobs, len(envs)))
     if done is not None:
         chunks = [c for c in chunks if not all(done(j) for j in c)]
     bar = tqdm(total=sum(map(len, chunks)), desc=desc, disable=not progress, leave=False)
     for chunk in chunks:
-        outs = run_batch(envs, policy, chunk)
+        outs = run_batch(envs, policy, chunk, render=render)
         bar.update(len(chunk))
         yield from outs
     bar.close()
@@ -353,26 +465,27 @@ def run_open_loop(env: SimEnv, job: Job, actions: np.ndarray) -> dict:
     """Restore, perturb, then execute ``actions`` open loop (the perturbed expert-suffix oracle).
 
     Same outcome fields and success/error semantics as :func:`run_batch`; the horizon is
-    ``len(actions)``.
+    ``len(actions)``. Nothing reads the observations: the cameras are not rendered.
     """
     out = {**job.key, **job.meta, "noise_seed": job.noise_seed, "horizon": len(actions)}
     out.update(success=False, steps=0, status="ok", error="")
     try:
-        _, measures = _start(env, job)
-        out.update(measures)
-        reason = _unstable(env)
-        if reason:
-            raise FloatingPointError(reason)
-        out["success"] = bool(env.success())
-        for t, action in enumerate(actions):
-            if out["success"]:
-                break
-            env.step(action)
-            out["steps"] = t + 1
+        with _without_images(env):
+            _, measures = _start(env, job)
+            out.update(measures)
             reason = _unstable(env)
             if reason:
                 raise FloatingPointError(reason)
             out["success"] = bool(env.success())
+            for t, action in enumerate(actions):
+                if out["success"]:
+                    break
+                env.step(action)
+                out["steps"] = t + 1
+                reason = _unstable(env)
+                if reason:
+                    raise FloatingPointError(reason)
+                out["success"] = bool(env.success())
     except Exception as exc:
         out.update(status="error", error=f"{type(exc).__name__}: {exc}", success=False)
     return out

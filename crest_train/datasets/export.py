@@ -13,7 +13,11 @@ SOURCE is one of
   run's ``tasks/<task>/demos.hdf5`` go to ``OUT/<task>`` (lerobot) or
   ``OUT/<instruction>_demo.hdf5`` (libero, LIBERO's one-file-per-task naming);
 * a stage's collected data (``checkpoints/<stage>.data.npz``, BC format: DART / DAgger rounds),
-  ``lerobot`` only (it holds no simulator states, which LIBERO files need).
+  ``lerobot`` only (it holds no simulator states, which LIBERO files need). Its camera images
+  (``observation.images.<camera>`` uint8 (N, H, W, 3), when the stage's policy reads images)
+  are written as PNG frames, and the stage checkpoint's ``render.json`` (cameras, image size,
+  render flags) is copied to the dataset's ``meta/render.json``
+  (``python -m crest_train.train_offline`` carries it to the checkpoint it trains).
 
 The language instruction defaults to the task's (its plugin's ``Task.instruction``); for an
 ``.npz`` it is read from the run's ``demos.hdf5`` next to ``checkpoints/`` when there is one.
@@ -28,6 +32,8 @@ import sys
 from pathlib import Path
 
 FORMATS = ("lerobot", "libero")
+RENDER_RECORD = "render.json"
+"""``provenance.RENDER_RECORD`` (a higher layer: not imported here)."""
 
 
 class ExportError(Exception):
@@ -67,6 +73,19 @@ def _instruction_for(path: Path, given: str | None) -> str:
     return language or default_instruction(str(env_args.get("env_name", "")))
 
 
+def _copy_render_record(npz: Path, dataset: Path) -> None:
+    """The stage checkpoint's ``render.json`` (how its images were rendered) into ``meta/``.
+
+    ``checkpoints/<stage>.data.npz`` -> ``checkpoints/<stage>/render.json``, when the stage's
+    policy read images; ``train_offline`` copies it beside the checkpoint it trains.
+    """
+    import shutil
+
+    record = npz.with_name(npz.name.removesuffix(".data.npz")) / RENDER_RECORD
+    if npz.name.endswith(".data.npz") and record.is_file():
+        shutil.copyfile(record, dataset / "meta" / RENDER_RECORD)
+
+
 def export_one(path: Path, fmt: str, out: Path, args: argparse.Namespace) -> Path:
     """Export one demo file or ``.npz`` to ``out`` in format ``fmt``."""
     import numpy as np
@@ -80,8 +99,10 @@ def export_one(path: Path, fmt: str, out: Path, args: argparse.Namespace) -> Pat
         from crest_train.datasets.export_lerobot import export_lerobot
 
         with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
-        return export_lerobot(data, out, args.repo_id, args.fps, instruction)
+            data = {k: z[k] for k in z.files}  # camera images stay uint8 (N, H, W, 3)
+        written = export_lerobot(data, out, args.repo_id, args.fps, instruction)
+        _copy_render_record(path, written)
+        return written
     demos = read_demos(path)
     for key in args.drop or ():
         for d in demos:

@@ -10,11 +10,14 @@ from tqdm.auto import tqdm
 from crest_train.envs.base import SimEnv
 from crest_train.states.demo import Demo
 
+IMAGE_PREFIX = "observation.images."
+"""Camera image keys: ``observation.images.<camera>``, uint8 (H, W, 3) per frame."""
+
 
 def _obs_array(key: str, values: list) -> np.ndarray:
     """Stacked observations: images (``observation.images.*``) stay uint8, the rest float32."""
     arr = np.stack(values)
-    return arr if key.startswith("observation.images.") else arr.astype(np.float32)
+    return arr if key.startswith(IMAGE_PREFIX) else arr.astype(np.float32)
 
 
 def record_expert_demo(
@@ -102,24 +105,55 @@ def generate_demos(
 
 
 def bc_arrays(demos: list[Demo], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Concatenate demos into a BC dataset.
+    """Concatenate demos into a BC dataset (one row per frame, ordered by demo then frame).
 
-    Keys: obs keys (N, D) float32, ``action`` (N, 7) float32, ``episode_index`` and
-    ``frame_index`` (N,) int64.
+    Keys: the obs ``keys``, state keys as float32 (N, D) and camera images
+    (``observation.images.*``) as uint8 (N, H, W, 3); ``action`` (N, 7) float32 in [-1, 1];
+    ``episode_index`` (the demo's position in ``demos``) and ``frame_index`` (N,) int64.
+
+    Raises:
+        ValueError: a demo lacks one of ``keys`` (names the key and the demo), or an image key
+            is not (T, H, W, 3) uint8-valued.
     """
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     out.update(action=[], episode_index=[], frame_index=[])
     for i, d in enumerate(demos):
         for k in keys:
-            out[k].append(d.obs[k].astype(np.float32))
+            if k not in d.obs:
+                raise ValueError(
+                    f"BC data: demo {d.name!r} has no observation key {k!r} "
+                    f"(it has {', '.join(sorted(d.obs))})"
+                )
+            out[k].append(_bc_column(k, d.obs[k], d.name))
         out["action"].append(d.actions.astype(np.float32))
         out["episode_index"].append(np.full(d.length, i, dtype=np.int64))
         out["frame_index"].append(np.arange(d.length, dtype=np.int64))
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+def _bc_column(key: str, values: np.ndarray, demo: str) -> np.ndarray:
+    """One demo's frames of ``key``: images uint8 (T, H, W, 3), anything else float32."""
+    if not key.startswith(IMAGE_PREFIX):
+        return np.asarray(values).astype(np.float32)
+    values = np.asarray(values)
+    if values.ndim != 4 or values.shape[-1] != 3:
+        raise ValueError(f"BC data: demo {demo!r} {key!r} must be (T, H, W, 3), got {values.shape}")
+    if values.dtype != np.uint8:  # demo files may store images as float: exact integers only
+        if not np.array_equal(values, np.clip(np.round(values), 0, 255)):
+            raise ValueError(f"BC data: demo {demo!r} {key!r} holds non-uint8 values")
+        values = values.astype(np.uint8)
+    return values
+
+
 def concat_bc(*parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Concatenate BC datasets, renumbering ``episode_index`` so episodes stay distinct."""
+    """Concatenate BC datasets, renumbering ``episode_index`` so episodes stay distinct.
+
+    Every part must have the same keys; images (``observation.images.*``) stay uint8.
+
+    Raises:
+        ValueError: parts with different keys, or an image key that is uint8 in one part and
+            not in another (concatenating would silently turn the images to float).
+    """
     out: dict[str, list[np.ndarray]] = {k: [] for k in parts[0]}
     offset = 0
     for part in parts:
@@ -129,4 +163,8 @@ def concat_bc(*parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             out[k].append(v + offset if k == "episode_index" else v)
         if part["episode_index"].size:
             offset += int(part["episode_index"].max()) + 1
+    for k, values in out.items():
+        if k.startswith(IMAGE_PREFIX) and len({np.asarray(v).dtype for v in values}) > 1:
+            dtypes = sorted({str(np.asarray(v).dtype) for v in values})
+            raise ValueError(f"BC datasets: {k!r} has dtypes {dtypes}; images must all be uint8")
     return {k: np.concatenate(v) for k, v in out.items()}

@@ -20,6 +20,14 @@ bottom row first (robosuite 1.4's default ``IMAGE_CONVENTION = "opengl"`` keeps 
 its images are upside down); ``render_rgb`` flips them to top row first, the usual image
 convention (LeRobot's, robosuite's ``"opencv"``). Images are HWC ``uint8`` RGB. They depend on
 the GL backend and driver: compare images only within one backend on one machine.
+
+Renderer settings (``render_settings``): robosuite's look is MuJoCo's default scene, with
+reflections (the mirror-like floor and table), shadows and the skybox on. Each can be switched
+off per env; ``render_rgb`` writes them into the context's scene flags
+(``MjvScene.flags[mjRND_REFLECTION / mjRND_SHADOW / mjRND_SKYBOX]``) before every render, so a
+context shared across rebuilds or envs never carries another env's settings. On CPU software
+rendering the reflections cost about half of a render (each reflective surface redraws the
+scene mirrored); the images change, the physics does not.
 """
 
 from __future__ import annotations
@@ -40,6 +48,16 @@ IMAGE_KEY_PREFIX = "observation.images."
 
 CAMERA_ALIASES = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 """Our camera names -> robosuite camera names; any other name is a robosuite camera name."""
+
+RENDER_DEFAULTS: dict[str, bool] = {"reflections": True, "shadows": True, "skybox": True}
+"""Renderer settings and robosuite's look (MuJoCo's default scene flags): all on."""
+
+_RENDER_FLAGS = {
+    "reflections": "mjRND_REFLECTION",
+    "shadows": "mjRND_SHADOW",
+    "skybox": "mjRND_SKYBOX",
+}
+"""Setting -> ``mujoco.mjtRndFlag`` member it switches."""
 
 _MIN_CONTEXT_SIZE = (480, 640)
 """robosuite's default offscreen buffer (H, W)."""
@@ -64,6 +82,33 @@ def image_size(size: int | tuple[int, int]) -> tuple[int, int]:
     if len(hw) != 2 or not all(int(v) == v and v > 0 for v in hw):
         raise ValueError(f"camera_size must be a positive int or (height, width), got {size!r}")
     return int(hw[0]), int(hw[1])
+
+
+def render_settings(render: dict | None) -> dict[str, bool]:
+    """Complete, checked renderer settings: ``render`` over :data:`RENDER_DEFAULTS`.
+
+    Args:
+        render: ``{"reflections", "shadows", "skybox"}`` -> bool, any subset; None or a missing
+            key keeps robosuite's look (on).
+
+    Returns:
+        all three keys, bools, in :data:`RENDER_DEFAULTS` order.
+
+    Raises:
+        ValueError: an unknown key (named, with the known ones) or a value that is not a bool.
+    """
+    render = dict(render or {})
+    unknown = [k for k in render if k not in RENDER_DEFAULTS]
+    if unknown:
+        raise ValueError(
+            f"unknown render setting(s) {unknown}; known: {', '.join(RENDER_DEFAULTS)}"
+        )
+    out = dict(RENDER_DEFAULTS)
+    for key, value in render.items():
+        if not isinstance(value, bool | np.bool_):
+            raise ValueError(f"render setting {key!r} must be a bool, got {value!r}")
+        out[key] = bool(value)
+    return out
 
 
 def _has_gpu_device() -> bool:
@@ -214,7 +259,18 @@ def _free_live_contexts() -> None:
             context.gl_ctx.free()  # idempotent: robosuite's __del__ later finds no context
 
 
-def render_rgb(sim, camera_id: int, height: int, width: int) -> np.ndarray:
+def _apply_settings(context, settings: dict[str, bool] | None) -> None:
+    """Write the renderer settings into the context's scene flags (None: robosuite's look)."""
+    import mujoco
+
+    flags = context.scn.flags
+    for key, value in (settings or RENDER_DEFAULTS).items():
+        flags[getattr(mujoco.mjtRndFlag, _RENDER_FLAGS[key])] = int(value)
+
+
+def render_rgb(
+    sim, camera_id: int, height: int, width: int, settings: dict[str, bool] | None = None
+) -> np.ndarray:
     """Render one fixed camera of ``sim`` as it stands (no ``mj_forward`` here).
 
     Args:
@@ -222,6 +278,7 @@ def render_rgb(sim, camera_id: int, height: int, width: int) -> np.ndarray:
         camera_id: MuJoCo camera id.
         height: image height in pixels.
         width: image width in pixels.
+        settings: renderer settings (:func:`render_settings`'s dict); None: robosuite's look.
 
     Returns:
         RGB image, top row first, uint8 (height, width, 3).
@@ -229,6 +286,7 @@ def render_rgb(sim, camera_id: int, height: int, width: int) -> np.ndarray:
     from robosuite.utils.binding_utils import _MjSim_render_lock
 
     context = _offscreen_context(sim, height, width)
+    _apply_settings(context, settings)
     with _MjSim_render_lock:
         # robosuite never re-binds a context: with several envs, the last one created is current
         context.gl_ctx.make_current()

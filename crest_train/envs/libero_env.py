@@ -232,6 +232,7 @@ class LiberoEnv(RobosuiteEnv):
             (``libero_eval.TASK_MAX_STEPS``), else ``DEFAULT_HORIZON``.
         cameras: as ``RobosuiteEnv`` (``agentview``, ``wrist``); empty (default): state only.
         camera_size: as ``RobosuiteEnv``.
+        render: renderer settings, as ``RobosuiteEnv`` (``reflections``, ``shadows``, ``skybox``).
         starts: ``"split"`` (default): ``reset(official_seed(k))`` is official initial state
             ``k``, any other seed a start from the BDDL placement samplers under that numpy
             seed; ``"official"``: every seed is official state ``seed % n``; ``"sampled"``:
@@ -245,7 +246,7 @@ class LiberoEnv(RobosuiteEnv):
             ``ignore_done`` are forced).
 
     Raises:
-        ValueError: bad task name, suite, index, camera or ``starts``.
+        ValueError: bad task name, suite, index, camera, ``render`` key or ``starts``.
         ImportError: LIBERO is not installed (``uv sync --extra libero``).
     """
 
@@ -261,6 +262,7 @@ class LiberoEnv(RobosuiteEnv):
         settle_steps: int = NUM_SETTLE_STEPS,
         task_order_index: int = 0,
         fast_step: bool = True,
+        render: dict | None = None,
         **env_kwargs,
     ):
         if starts not in STARTS:
@@ -291,6 +293,8 @@ class LiberoEnv(RobosuiteEnv):
         self.horizon = int(horizon)
         self.cameras = self._check_cameras(cameras)
         self.camera_size = _cameras.image_size(camera_size)
+        self._render = _cameras.render_settings(render)
+        self.renders = 0
         if self.cameras:
             _cameras.require_offscreen_gl()
         self._kwargs = {**env_kwargs, **_FORCED_KWARGS, "horizon": self.horizon}
@@ -458,15 +462,19 @@ class LiberoEnv(RobosuiteEnv):
                 self._control_env.reset()  # retries LIBERO's RandomizationError
             self._xml_source = None
         for _ in range(self.settle_steps):
-            self.step(SETTLE_ACTION)
+            self.step(SETTLE_ACTION, images=False)  # nobody reads these (same physics)
 
     def success(self) -> bool:
         """LIBERO's ``check_success()``: the BDDL goal holds in the current state."""
         return bool(self._control_env.check_success())
 
-    def observation(self) -> Observation:
-        """``RobosuiteEnv.observation`` with the articulated joints' qpos appended."""
-        obs = super().observation()
+    def observation(self, images: bool = True) -> Observation:
+        """``RobosuiteEnv.observation`` with the articulated joints' qpos appended.
+
+        Args:
+            images: render the cameras (False: state keys only), as ``RobosuiteEnv``.
+        """
+        obs = super().observation(images)
         if self._articulation_qpos.size:
             extra = self.sim.data.qpos[self._articulation_qpos].astype(np.float32)
             obs[ENV_STATE_KEY] = np.concatenate([obs[ENV_STATE_KEY], extra])
@@ -482,6 +490,7 @@ class LiberoEnv(RobosuiteEnv):
         """robomimic-style ``env_args`` plus the LIBERO task (suite, index, name, language)."""
         kwargs = {key: value for key, value in self._kwargs.items()}
         kwargs["bddl_file_name"] = self.bddl_file
+        kwargs.update(self._render_kwargs())
         return {
             "env_name": self.spec.env_name,
             "type": ROBOSUITE_ENV_TYPE,
@@ -521,6 +530,8 @@ class LiberoEnv(RobosuiteEnv):
 
     def __repr__(self) -> str:
         extra = f", cameras={self.cameras}, camera_size={self.camera_size}" if self.cameras else ""
+        if self._render_kwargs():
+            extra += f", render={self._render}"
         return (
             f"LiberoEnv(task={self.task!r}, horizon={self.horizon}, starts={self.starts!r}{extra})"
         )

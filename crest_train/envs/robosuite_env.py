@@ -27,6 +27,14 @@ with its renderer off: the GL context is made lazily per ``MjSim`` (``envs.camer
 reads the state after ``mj_forward``, so the physics, snapshots and state keys are bitwise those
 of the state-only env, and a restored snapshot renders the same image. The GL backend
 (``MUJOCO_GL``) is chosen when this module is imported (``cameras.configure_gl_backend``).
+
+Rendering on demand: ``step(action, images=False)`` / ``observation(images=False)`` skip the
+renders and return the state keys only (same physics, same state keys), for rollouts whose policy
+will not read this step's images (an action chunk still queued: ``audit.rollout.run_batch``).
+``env.renders`` counts the camera images rendered so far (one per camera per rendered
+observation). ``render={"reflections": False, ...}`` switches robosuite's reflective floor and
+table, shadows or skybox off in the images (``cameras.render_settings``): about half the render
+cost on CPU software rendering, a different-looking image, the same physics.
 """
 
 from __future__ import annotations
@@ -138,6 +146,9 @@ class RobosuiteEnv:
             (``agentview``, ``wrist`` = ``robot0_eye_in_hand``, or any robosuite camera name);
             empty (the default): state only, no GL needed.
         camera_size: image (height, width) in pixels, or an int for square images.
+        render: renderer settings ``{"reflections", "shadows", "skybox"}`` -> bool (any subset;
+            None or a missing key: on, robosuite's look); recorded in ``env_args`` only with
+            cameras and when not all on.
         fast_step: step with ``envs.fast_step`` (the default): the same substeps without the
             redundant forward passes and per-call lookups, bitwise equal to the stock loop;
             False runs robosuite's substep loop as written (not recorded in ``env_args``).
@@ -149,11 +160,14 @@ class RobosuiteEnv:
         RuntimeError: cameras were asked for and no offscreen GL context can be made (the
             message names ``MUJOCO_GL``).
         TypeError: ``spec`` is not a ``TaskSpec`` (a task name: use ``tasks.make_env``).
-        ValueError: unknown camera, or a bad ``camera_size``.
+        ValueError: unknown camera, a bad ``camera_size``, or an unknown ``render`` key.
     """
 
     reset_cache_size = _RESET_CACHE_SIZE
     """Seeded starts kept as snapshots (a repeated ``reset(seed)`` restores instead)."""
+
+    _images_on = True
+    """False inside ``without_images()``: observations skip the renders."""
 
     action_dim = 7
 
@@ -164,6 +178,7 @@ class RobosuiteEnv:
         cameras: Sequence[str] = (),
         camera_size: int | tuple[int, int] = (128, 128),
         fast_step: bool = True,
+        render: dict | None = None,
         **env_kwargs,
     ):
         if not isinstance(spec, TaskSpec):
@@ -178,6 +193,9 @@ class RobosuiteEnv:
         self.object_joints = self.spec.object_joints
         self.cameras: tuple[str, ...] = self._check_cameras(cameras)
         self.camera_size: tuple[int, int] = _cameras.image_size(camera_size)
+        self._render = _cameras.render_settings(render)
+        self.renders = 0
+        """Camera images rendered so far (one per camera per observation with images)."""
         if self.cameras:
             _cameras.require_offscreen_gl()
         self._kwargs = self._make_kwargs(env_kwargs)
@@ -319,7 +337,7 @@ class RobosuiteEnv:
                 self._reset_cache.popitem(last=False)
         return obs
 
-    def step(self, action: np.ndarray) -> Observation:
+    def step(self, action: np.ndarray, images: bool = True) -> Observation:
         """Apply one 20 Hz control step: robosuite's substep loop, then a fresh observation.
 
         With ``fast_step`` (the default) the substeps run through ``envs.fast_step`` (bitwise
@@ -328,6 +346,8 @@ class RobosuiteEnv:
         Args:
             action: (7,) OSC_POSE delta in [-1, 1] (x, y, z, roll, pitch, yaw) + gripper
                 (-1 open, +1 close).
+            images: render the cameras into the observation (False: state keys only; the
+                physics is the same either way).
         """
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (self.action_dim,):
@@ -341,7 +361,7 @@ class RobosuiteEnv:
                 sim.step()
         env.cur_time += env.control_timestep
         env._post_action(action)
-        return self.observation()
+        return self.observation(images)
 
     def _n_substeps(self) -> int:
         return int(self.env.control_timestep / self.env.model_timestep)
@@ -350,11 +370,14 @@ class RobosuiteEnv:
         """The task predicate (robosuite ``_check_success``; lift: cube 4 cm above the table)."""
         return bool(self.env._check_success())
 
-    def observation(self) -> Observation:
+    def observation(self, images: bool = True) -> Observation:
         """``mj_forward``, robosuite's observables with ``force_update`` (float32), then images.
 
-        With ``cameras``, also ``observation.images.<camera>``: RGB uint8 (H, W, 3), top row
-        first, rendered from the current state.
+        Args:
+            images: with ``cameras``, also render ``observation.images.<camera>``: RGB uint8
+                (H, W, 3), top row first, from the current state (``render_settings`` applied;
+                each adds 1 to ``renders``). False (or inside ``without_images``): the state
+                keys only.
         """
         self.sim.forward()
         raw = self.env._get_observations(force_update=True)
@@ -362,15 +385,41 @@ class RobosuiteEnv:
             STATE_KEY: _concat(raw, self.spec.state_keys),
             ENV_STATE_KEY: _concat(raw, self.spec.env_state_keys),
         }
-        if self.cameras:
+        if images and self.cameras and self._images_on:
             height, width = self.camera_size
             model = self.sim.model
             for camera in self.cameras:
                 camera_id = model.camera_name2id(_cameras.robosuite_camera(camera))
                 obs[_cameras.image_key(camera)] = _cameras.render_rgb(
-                    self.sim, camera_id, height, width
+                    self.sim, camera_id, height, width, self._render
                 )
+                self.renders += 1
         return obs
+
+    @contextmanager
+    def without_images(self) -> Iterator[None]:
+        """Skip the renders of every observation made inside (state keys only).
+
+        For observations nobody reads: ``restore``, ``set_qpos``, ``step``, ... of a job's start
+        and perturbation, before its first observation. Nests; the physics is the same.
+        """
+        saved = self._images_on
+        self._images_on = False
+        try:
+            yield
+        finally:
+            self._images_on = saved
+
+    @property
+    def render_settings(self) -> dict[str, bool]:
+        """The renderer settings: ``{"reflections", "shadows", "skybox"}`` -> bool (a copy)."""
+        return dict(self._render)
+
+    def _render_kwargs(self) -> dict:
+        """``{"render": settings}`` for ``env_args`` with cameras and non-default settings."""
+        if self.cameras and self._render != _cameras.RENDER_DEFAULTS:
+            return {"render": dict(self._render)}
+        return {}
 
     @property
     def image_keys(self) -> tuple[str, ...]:
@@ -610,11 +659,16 @@ class RobosuiteEnv:
         return self._xml
 
     def env_args(self) -> dict:
-        """The robomimic ``env_args``: ``{"env_name", "type": 1, "env_kwargs"}``."""
+        """The robomimic ``env_args``: ``{"env_name", "type": 1, "env_kwargs"}``.
+
+        ``env_kwargs`` also holds ``render`` (the renderer settings) when the env has cameras
+        and the settings are not robosuite's look, so state-only and default envs write what
+        they always wrote.
+        """
         return {
             "env_name": self.spec.env_name,
             "type": ROBOSUITE_ENV_TYPE,
-            "env_kwargs": copy.deepcopy(self._kwargs),
+            "env_kwargs": {**copy.deepcopy(self._kwargs), **self._render_kwargs()},
         }
 
     def close(self) -> None:
@@ -627,4 +681,6 @@ class RobosuiteEnv:
 
     def __repr__(self) -> str:
         extra = f", cameras={self.cameras}, camera_size={self.camera_size}" if self.cameras else ""
+        if self._render_kwargs():
+            extra += f", render={self._render}"
         return f"RobosuiteEnv(task={self.task!r}, horizon={self.horizon}{extra})"

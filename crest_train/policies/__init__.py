@@ -35,6 +35,11 @@ SMALL_DIFFUSION: dict[str, Any] = {
 }
 """Diffusion Policy small enough for CPU (needs the ``lerobot[diffusion]`` extra)."""
 
+REQUIRED_PACKAGES: dict[str, tuple[str, str]] = {
+    "diffusion": ("diffusers", "uv pip install 'lerobot[diffusion]'"),
+}
+"""LeRobot policy type -> (a package it needs beyond our dependencies, how to install it)."""
+
 LEROBOT_PRESETS: dict[str, dict[str, Any]] = {
     "crest_mlp": {},
     "act": SMALL_ACT,
@@ -50,6 +55,9 @@ POLICIES: Registry[Callable[..., Policy]] = Registry("policy")
 
 ``act``, ``crest_mlp``, ``diffusion``: fresh LeRobot policies built offline from ``data=`` (a BC
 data dict or LeRobot dataset stats), ``seed``, ``device``; further kwargs override the preset.
+A data dict's ``observation.images.<camera>`` (uint8 (N, H, W, 3)) become image inputs
+(presets ``conf/policy/*_vision.yaml``). ``diffusion`` needs ``diffusers`` (one-line ImportError
+naming ``lerobot[diffusion]`` without it).
 ``zero`` (``action_dim=7``); ``expert`` (``envs=``, ``task=``: the privileged scripted expert);
 ``openvla_oft_remote`` (``url=``, ``instruction=``: an OpenVLA-OFT server); ``remote``
 (``url=``: a ``crest_train.policies.serve`` server). A miss raises ``ValueError("unknown
@@ -57,10 +65,29 @@ policy '<name>'; known: ...")``.
 """
 
 
+def require_packages(policy_type: str) -> None:
+    """Raise a one-line ImportError naming the install command if ``policy_type`` lacks one.
+
+    Raises:
+        ImportError: ``policy 'diffusion' needs the 'diffusers' package, which is not installed:
+            uv pip install 'lerobot[diffusion]'``.
+    """
+    from importlib.util import find_spec
+
+    if policy_type in REQUIRED_PACKAGES:
+        package, install = REQUIRED_PACKAGES[policy_type]
+        if find_spec(package) is None:
+            raise ImportError(
+                f"policy '{policy_type}' needs the '{package}' package, which is not installed: "
+                f"{install}"
+            )
+
+
 def _lerobot_factory(policy_type: str) -> Callable[..., Policy]:
     def build(data: dict, seed: int = 0, device: str = "cpu", **overrides: Any) -> Policy:
         from crest_train.policies.lerobot_policy import LeRobotPolicy
 
+        require_packages(policy_type)
         config = {**LEROBOT_PRESETS[policy_type], **overrides}
         return LeRobotPolicy.from_config(policy_type, data, seed=seed, device=device, **config)
 
@@ -117,6 +144,7 @@ def load_policy(path: str, device: str | None = None) -> Policy:
 __all__ = [
     "LEROBOT_PRESETS",
     "POLICIES",
+    "REQUIRED_PACKAGES",
     "ObservationBatch",
     "Policy",
     "SMALL_ACT",
@@ -124,4 +152,5 @@ __all__ = [
     "TRAINABLE",
     "ZeroPolicy",
     "load_policy",
+    "require_packages",
 ]

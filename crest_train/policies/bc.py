@@ -2,9 +2,12 @@
 
 A BC dataset is a dict of numpy arrays, one row per frame, ordered by episode then frame:
 ``observation.state`` (N, 9), ``observation.environment_state`` (N, 10), ``action`` (N, 7) in
-[-1, 1], and optionally ``episode_index`` / ``frame_index`` (N,) int64. Windows (observation
+[-1, 1], optionally camera images ``observation.images.<camera>`` uint8 (N, H, W, 3) (top row
+first), and optionally ``episode_index`` / ``frame_index`` (N,) int64. Windows (observation
 history, action chunks) never cross an episode boundary: out-of-episode frames repeat the
 episode's first/last frame and are flagged in ``<key>_is_pad``, as ``LeRobotDataset`` does.
+Images stay uint8 in memory; only a sampled batch becomes float32 (B, 3, H, W) in [0, 1], as
+LeRobot feeds images to policies.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from crest_train.policies.stats import ACTION, compute_stats
+from crest_train.policies.stats import ACTION, IMAGE_PREFIX, compute_stats, image_keys
 
 if TYPE_CHECKING:
     from crest_train.policies.lerobot_policy import LeRobotPolicy
@@ -67,9 +70,10 @@ class WindowedData:
     """A BC dataset as torch tensors with precomputed observation / action windows.
 
     Attributes:
-        tensors: Feature key -> float32 (N, D).
+        tensors: Feature key -> float32 (N, D), or for an image key (``observation.images.*``)
+            uint8 (N, H, W, 3), sharing the data's memory where it is contiguous uint8.
         windows: Feature key -> (index (N, T), is_pad (N, T)); keys without a window are
-            sampled as single frames (B, D).
+            sampled as single frames (B, D) / (B, 3, H, W).
     """
 
     tensors: dict[str, Tensor]
@@ -79,18 +83,32 @@ class WindowedData:
         return len(self.tensors[ACTION])
 
     def sample(self, rows: Tensor) -> dict[str, Tensor]:
-        """A raw (unnormalised) batch for rows (B,): (B, D) or (B, T, D) plus ``*_is_pad``."""
+        """A raw (unnormalised) batch for rows (B,) plus ``*_is_pad`` (B, T) for windowed keys.
+
+        States and actions are float32 (B, D) or (B, T, D); images float32 (B, 3, H, W) or
+        (B, T, 3, H, W) in [0, 1] (only the batch is converted from uint8).
+        """
         batch = {}
         for key, values in self.tensors.items():
             if key not in self.windows:
-                batch[key] = values[rows]
+                batch[key] = _model_images(values[rows]) if _is_image(key) else values[rows]
                 continue
             index, pad = self.windows[key]
-            batch[key] = values[index[rows]]
+            picked = values[index[rows]]
+            batch[key] = _model_images(picked) if _is_image(key) else picked
             batch[f"{key}_is_pad"] = pad[rows]
         if f"{ACTION}_is_pad" not in batch:
             batch[f"{ACTION}_is_pad"] = torch.zeros(len(rows), dtype=torch.bool)
         return batch
+
+
+def _is_image(key: str) -> bool:
+    return key.startswith(IMAGE_PREFIX)
+
+
+def _model_images(images: Tensor) -> Tensor:
+    """uint8 (..., H, W, 3) -> float32 (..., 3, H, W) in [0, 1] (LeRobot's image convention)."""
+    return images.movedim(-1, -3).float().div_(255.0)
 
 
 def make_windowed_data(
@@ -99,12 +117,26 @@ def make_windowed_data(
     obs_deltas: list[int] | None,
     action_deltas: list[int] | None,
 ) -> WindowedData:
-    """Tensors for ``obs_keys`` + ``action`` and their windows from the config's delta indices."""
+    """Tensors for ``obs_keys`` + ``action`` and their windows from the config's delta indices.
+
+    Image keys (``observation.images.*``) must be uint8 (N, H, W, 3) and stay uint8 (no copy
+    when contiguous); the other keys become float32 tensors.
+
+    Raises:
+        KeyError: a key is missing from ``data``.
+        ValueError: an image array is not uint8 (N, H, W, 3).
+    """
     missing = [k for k in [*obs_keys, ACTION] if k not in data]
     if missing:
         raise KeyError(f"BC data lacks {missing}; has {sorted(data)}")
+    images = set(image_keys({k: data[k] for k in obs_keys if _is_image(k)}))
     start, end = episode_bounds(data)
-    tensors = {k: torch.as_tensor(np.asarray(data[k], np.float32)) for k in [*obs_keys, ACTION]}
+    tensors = {
+        k: torch.from_numpy(np.ascontiguousarray(data[k]))
+        if k in images
+        else torch.as_tensor(np.asarray(data[k], np.float32))
+        for k in [*obs_keys, ACTION]
+    }
     windows = {}
     for keys, deltas in ((obs_keys, obs_deltas), ([ACTION], action_deltas)):
         if deltas is None:

@@ -620,8 +620,9 @@ class ConventionPolicy:
     LIBERO conventions act in our action space: OSC_POSE delta + gripper, [-1, 1]).
     ``policy_id`` is the inner policy's, unchanged: the convention of a checkpoint is read off
     the checkpoint itself (``detect``), so it adds nothing to the weights' identity, and the run
-    records it with the task's view. Other attributes (``reset_envs``, ``save``, ``model``,
-    ``n_action_steps``, ...) are the inner policy's.
+    records it with the task's view. ``needs_images`` (which envs' images the next ``act``
+    reads: the rollout renders only those) is the inner policy's, or all True. Other attributes
+    (``reset_envs``, ``save``, ``model``, ``n_action_steps``, ...) are the inner policy's.
 
     Args:
         inner: the policy (``Policy`` protocol) trained in ``convention``.
@@ -633,6 +634,7 @@ class ConventionPolicy:
         self.inner = inner
         self.convention = get(convention)
         self.instruction = instruction
+        self._n_envs = 1
 
     @property
     def policy_id(self) -> str:
@@ -641,11 +643,24 @@ class ConventionPolicy:
 
     def reset(self, n_envs: int = 1) -> None:
         """Start ``n_envs`` fresh episodes of the inner policy."""
+        self._n_envs = int(n_envs)
         self.inner.reset(n_envs)
 
     def act(self, obs: ObservationBatch) -> np.ndarray:
         """Actions (B, 7) float32 of the inner policy for our observations (B, ...)."""
+        self._n_envs = len(next(iter(obs.values())))
         return self.inner.act(self.convention.map(obs, self.instruction))
+
+    def needs_images(self) -> np.ndarray:
+        """Whether the next ``act`` reads env ``i``'s images, bool (B,): the inner policy's.
+
+        An inner policy without ``needs_images`` reads every step: all True (B from the last
+        ``act``, else the last ``reset``).
+        """
+        ask = getattr(self.inner, "needs_images", None)
+        if ask is not None:
+            return np.asarray(ask(), dtype=bool)
+        return np.ones(self._n_envs, dtype=bool)
 
     def __getattr__(self, name: str):
         if name == "inner":  # not yet set (unpickling): no recursion

@@ -4,7 +4,9 @@ Normalisation lives in LeRobot's pre/post-processors; this adapter owns per-envi
 observation histories and action queues so that B environments can start episodes at different
 times (LeRobot's ``select_action`` keeps one queue for the whole batch). Whenever any environment
 needs a new chunk, the model runs on the whole batch and only the environments that need it
-take their chunk: an environment's actions never depend on when the others reset.
+take their chunk: an environment's actions never depend on when the others reset, nor on the
+observations of the environments that do not take a chunk (``needs_images`` says which
+environments' images the next ``act`` reads; the others may be passed as zeros).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import torch
 from torch import Tensor
 
 from crest_train.policies.base import ObservationBatch
-from crest_train.policies.stats import compute_stats
+from crest_train.policies.stats import IMAGE_PREFIX, compute_stats, image_keys
 
 STATE_KEY = "observation.state"
 ENV_KEY = "observation.environment_state"
@@ -50,17 +52,43 @@ def _is_stats(obj: dict) -> bool:
     return all(isinstance(v, dict) for v in obj.values())
 
 
-def _features(stats: dict[str, dict[str, Any]]) -> tuple[dict, dict]:
-    """Input (STATE, ENV) and output (ACTION) PolicyFeatures with shapes read off the stats."""
+def _features(
+    stats: dict[str, dict[str, Any]], image_shapes: dict[str, tuple[int, ...]] | None = None
+) -> tuple[dict, dict]:
+    """Input (STATE, ENV, VISUAL) and output (ACTION) PolicyFeatures.
+
+    Args:
+        stats: ``dataset_stats``; STATE / ENV / ACTION shapes are read off their ``mean``, and
+            every ``observation.images.*`` key becomes a VISUAL input.
+        image_shapes: Image key -> (3, H, W), the VISUAL feature shape (an image's stats are
+            (3, 1, 1) and do not tell H and W).
+
+    Raises:
+        ValueError: an image key of ``stats`` has no shape in ``image_shapes``.
+    """
     from lerobot.configs import FeatureType, PolicyFeature
 
     def feature(key: str, kind: FeatureType) -> PolicyFeature:
         return PolicyFeature(type=kind, shape=tuple(np.shape(stats[key]["mean"])))
 
+    image_shapes = image_shapes or {}
     inputs = {STATE_KEY: feature(STATE_KEY, FeatureType.STATE)}
     if ENV_KEY in stats:
         inputs[ENV_KEY] = feature(ENV_KEY, FeatureType.ENV)
+    for key in sorted(k for k in stats if k.startswith(IMAGE_PREFIX)):
+        if key not in image_shapes:
+            raise ValueError(
+                f"{key}: image stats need the image shape (3, H, W): pass image_shapes= or "
+                "build from a BC data dict"
+            )
+        shape = tuple(int(d) for d in image_shapes[key])
+        inputs[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
     return inputs, {ACTION_KEY: feature(ACTION_KEY, FeatureType.ACTION)}
+
+
+def data_image_shapes(data: dict[str, np.ndarray]) -> dict[str, tuple[int, int, int]]:
+    """Image key -> VISUAL feature shape (3, H, W) of a BC data dict's uint8 (N, H, W, 3) images."""
+    return {k: (3, *data[k].shape[1:3]) for k in image_keys(data)}
 
 
 def _with_env_normalisation(mapping: dict) -> dict:
@@ -72,11 +100,20 @@ def _with_env_normalisation(mapping: dict) -> dict:
     return mapping
 
 
-def make_lerobot_config(policy_type: str, stats: dict, device: str = "cpu", **overrides):
-    """A LeRobot config of ``policy_type`` for our state-only features, buildable offline.
+def make_lerobot_config(
+    policy_type: str,
+    stats: dict,
+    device: str = "cpu",
+    image_shapes: dict[str, tuple[int, ...]] | None = None,
+    **overrides,
+):
+    """A LeRobot config of ``policy_type`` for our features, buildable offline.
 
-    Forces ``pretrained_backbone_weights=None`` (no ImageNet download) and ``push_to_hub=False``
-    where the config has them, and adds ``ENV`` to ``normalization_mapping`` when missing.
+    Inputs are ``observation.state``, ``observation.environment_state`` when ``stats`` has it,
+    and a VISUAL (3, H, W) feature per ``observation.images.*`` key of ``stats`` (its shape from
+    ``image_shapes``). Forces ``pretrained_backbone_weights=None`` (no ImageNet download) and
+    ``push_to_hub=False`` where the config has them, and adds ``ENV`` to
+    ``normalization_mapping`` when missing.
     """
     from lerobot.configs import PreTrainedConfig
 
@@ -89,7 +126,7 @@ def make_lerobot_config(policy_type: str, stats: dict, device: str = "cpu", **ov
     for name, value in (("pretrained_backbone_weights", None), ("push_to_hub", False)):
         if name in fields:
             overrides.setdefault(name, value)
-    inputs, outputs = _features(stats)
+    inputs, outputs = _features(stats, image_shapes)
     cfg = cls(input_features=inputs, output_features=outputs, device=device, **overrides)
     cfg.normalization_mapping = _with_env_normalisation(cfg.normalization_mapping)
     return cfg
@@ -121,6 +158,7 @@ class LeRobotPolicy:
         *,
         seed: int = 0,
         device: str = "cpu",
+        image_shapes: dict[str, tuple[int, ...]] | None = None,
         **config_overrides: Any,
     ) -> LeRobotPolicy:
         """A freshly initialised policy, built offline.
@@ -128,15 +166,25 @@ class LeRobotPolicy:
         Args:
             policy_type: A registered LeRobot type (``crest_mlp``, ``act``, ``diffusion``, ...).
             stats_or_data: LeRobot ``dataset_stats`` (key -> {"mean", "std", ...}) or a BC data
-                dict, from which ``compute_stats`` derives them.
+                dict, from which ``compute_stats`` derives them. A data dict's images
+                (``observation.images.<camera>``, uint8 (N, H, W, 3)) become VISUAL inputs of
+                shape (3, H, W) with per-channel (3, 1, 1) stats in [0, 1] units.
             seed: Seed of the weight initialisation (global torch RNG is restored afterwards).
             device: Torch device of model and processors.
+            image_shapes: Image key -> (3, H, W); needed only when ``stats_or_data`` is stats
+                with image keys.
             **config_overrides: Fields of the policy's config class (e.g. ``chunk_size=20``).
         """
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-        stats = stats_or_data if _is_stats(stats_or_data) else compute_stats(stats_or_data)
-        cfg = make_lerobot_config(policy_type, stats, device=device, **config_overrides)
+        if _is_stats(stats_or_data):
+            stats = stats_or_data
+        else:
+            stats = compute_stats(stats_or_data)
+            image_shapes = {**data_image_shapes(stats_or_data), **(image_shapes or {})}
+        cfg = make_lerobot_config(
+            policy_type, stats, device=device, image_shapes=image_shapes, **config_overrides
+        )
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             model = get_policy_class(cfg.type)(cfg).to(device)
@@ -227,12 +275,29 @@ class LeRobotPolicy:
             self._history[i].clear()
             self._queues[i].clear()
 
+    def needs_images(self) -> np.ndarray:
+        """Whether the next ``act`` reads each environment's images: bool (n_envs,).
+
+        All False for a model without VISUAL inputs; all True for one with VISUAL inputs and
+        ``n_obs_steps > 1`` (every frame enters the image history); otherwise True exactly where
+        the environment's action queue is empty (it takes a new chunk). Where False, ``act``
+        may be given zero images for that environment: its actions come from its queue, the
+        other rows' chunks never depend on its row (no batch-coupled layers in eval), and the
+        one-frame history that holds the zero frame is overwritten before it is read.
+        """
+        if not self._image_keys():
+            return np.zeros(self.n_envs, dtype=bool)
+        if self.n_obs_steps > 1:
+            return np.ones(self.n_envs, dtype=bool)
+        return np.array([not q for q in self._queues], dtype=bool)
+
     def act(self, obs: ObservationBatch) -> np.ndarray:
         """One action per environment.
 
         Args:
-            obs: Feature name -> float32 (B, D) with B == ``n_envs``; keys other than the
-                model's input features are ignored.
+            obs: Feature name -> float32 (B, D) with B == ``n_envs`` (images: uint8
+                (B, H, W, 3), top row first; zeros allowed where ``needs_images()`` is False);
+                keys other than the model's input features are ignored.
 
         Returns:
             float32 (B, A) actions clipped to [-1, 1].

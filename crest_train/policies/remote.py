@@ -27,7 +27,9 @@ Two conventions share the HTTP, retry and chunk-queue code (``RemotePolicy``):
   the answer's actions are executed unchanged.
 
 Each env has its own queue; a chunk is executed open-loop and the server is asked again only
-when that env's queue is empty (OpenVLA-OFT's ``action_queue``). ``reset(n)`` / ``reset_envs(ids)``
+when that env's queue is empty (OpenVLA-OFT's ``action_queue``), so ``needs_images()`` (True
+where the queue is empty) lets the rollout render an env's cameras only at the steps whose
+observation is sent. ``reset(n)`` / ``reset_envs(ids)``
 clear queues; in the raw convention the next request of a reset env carries ``reset: true`` so
 the server clears that session's state (also in the LIBERO convention with ``send_obs``).
 
@@ -488,6 +490,15 @@ class RemotePolicy:
         for i in np.asarray(env_ids, dtype=int).reshape(-1):
             self._queues[i].clear()
             self._fresh[i] = True
+
+    def needs_images(self) -> np.ndarray:
+        """Whether the next ``act`` sends env ``i``'s observation (its images), bool (B,).
+
+        True where env ``i``'s chunk queue is empty: only those envs ask the server, so the
+        rollout renders only their cameras (the others execute queued actions and send
+        nothing). Called after ``act``.
+        """
+        return np.array([not q for q in self._queues], dtype=bool)
 
     # acting -------------------------------------------------------------------------------------
 

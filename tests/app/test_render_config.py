@@ -8,9 +8,11 @@ was, so earlier rows keep their identity.
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 from crest_train.config import Config, PolicyConfig, RenderConfig, TaskConfig
-from crest_train.provenance import config_hash, read_render_record, write_render_record
+from crest_train.policies.render_record import read_render_record, write_render_record
+from crest_train.provenance import config_hash
 from tests import runs
 from tests.app.test_byo_inputs import one_line_error
 
@@ -70,3 +72,22 @@ def test_unknown_render_flag_and_unknown_input_key_name_the_field(tmp_path):
         runs.run_crest("+experiment=smoke", "policy.inputs=[observation.depth]", rc=2)
     )
     assert "policy.inputs" in line and "observation.depth" in line
+
+
+def test_cameras_make_the_default_policy_the_vision_preset():
+    """``task.cameras=[...]`` with the default ``crest_mlp`` trains the vision preset."""
+    import yaml
+
+    import crest_train
+
+    path = Path(crest_train.__file__).parent / "conf" / "policy" / "crest_mlp_vision.yaml"
+    preset = yaml.safe_load(path.read_text())
+    vision = Config(task=TaskConfig(cameras=["agentview", "wrist"]))
+    assert vision.policy.overrides == preset["overrides"]
+    assert vision.policy.overrides["chunk_size"] == 8
+    assert vision.policy.batch_size == preset["batch_size"]
+    assert Config().policy.overrides == {}  # no cameras: the state default as it was
+    own = Config(
+        task=TaskConfig(cameras=["agentview"]), policy=PolicyConfig(overrides={"chunk_size": 1})
+    )
+    assert own.policy.overrides == {"chunk_size": 1}

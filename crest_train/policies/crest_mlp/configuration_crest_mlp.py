@@ -1,4 +1,4 @@
-"""Config of the ``crest_mlp`` policy: a state-only MLP with optional action chunking."""
+"""Config of the ``crest_mlp`` policy: an MLP over state (and optional image) features."""
 
 from __future__ import annotations
 
@@ -9,12 +9,15 @@ from lerobot.optim import AdamWConfig
 
 ACTIVATIONS = ("relu", "gelu", "silu", "tanh", "mish")
 LOSSES = ("mse", "l1")
+IMAGE_POOLINGS = ("spatial_softmax", "avg")
 
 
 def _default_normalization() -> dict[str, NormalizationMode]:
     # ENV is listed on purpose: LeRobot's defaults omit it, which leaves
-    # observation.environment_state unnormalised.
+    # observation.environment_state unnormalised. VISUAL stays IDENTITY: images reach the model
+    # as LeRobot feeds them, (B, 3, H, W) float in [0, 1]; the encoder centres them itself.
     return {
+        "VISUAL": NormalizationMode.IDENTITY,
         "STATE": NormalizationMode.MEAN_STD,
         "ENV": NormalizationMode.MEAN_STD,
         "ACTION": NormalizationMode.MIN_MAX,
@@ -24,7 +27,22 @@ def _default_normalization() -> dict[str, NormalizationMode]:
 @PreTrainedConfig.register_subclass("crest_mlp")
 @dataclass
 class CrestMLPConfig(PreTrainedConfig):
-    """MLP from flattened (normalised) state features to a chunk of normalised actions.
+    """MLP from flattened (normalised) state features and image features to an action chunk.
+
+    Inputs are STATE/ENV features (D,) and, optionally, VISUAL features (3, H, W) (LeRobot's
+    image convention: float in [0, 1], top row first). Each camera has its own small conv
+    encoder (or one shared by all cameras, ``image_shared_encoder``): ``len(image_channels)``
+    3x3 conv layers (padding 1, strides ``image_strides``), each followed by an optional
+    GroupNorm (``image_group_norm_groups``) and ReLU, then ``image_pooling``:
+    ``spatial_softmax`` (a 1x1 conv to ``image_keypoints`` heat maps whose soft-argmax (x, y)
+    in [-1, 1] give 2 * ``image_keypoints`` features, robomimic / diffusion_policy style) or
+    ``avg`` (global average pool, ``image_channels[-1]`` features), then a linear layer to
+    ``image_feature_dim`` features. Per-camera encoders are the default because the cameras see
+    different things (the scene from afar, the gripper's close-up). The default encoder on a
+    64 x 64 image: 32 x 32 x 16, 16 x 16 x 32, 16 x 16 x 32, 32 keypoints. The image features of
+    every frame are concatenated after that frame's state features and the whole window is
+    flattened into the MLP. A config without VISUAL inputs builds exactly the state-only MLP
+    (the same weights from the same seed).
 
     Args:
         n_obs_steps: Observation frames fed to the MLP (current and ``n_obs_steps - 1`` past
@@ -32,12 +50,28 @@ class CrestMLPConfig(PreTrainedConfig):
         chunk_size: Actions predicted per forward pass.
         n_action_steps: Actions of each predicted chunk executed before predicting again
             (``<= chunk_size``).
-        normalization_mapping: FeatureType name -> NormalizationMode; includes ``ENV``.
+        normalization_mapping: FeatureType name -> NormalizationMode; includes ``ENV``;
+            ``VISUAL`` is IDENTITY (MEAN_STD works too, with per-channel (3, 1, 1) stats).
         hidden_dims: Widths of the hidden layers.
         activation: One of ``relu``, ``gelu``, ``silu``, ``tanh``, ``mish``.
         dropout: Dropout probability after each hidden activation (a fraction).
         layer_norm: Whether to apply LayerNorm before each hidden activation.
         loss: ``mse`` or ``l1`` on normalised actions, masked by ``action_is_pad``.
+        image_channels: Output channels of each conv layer of an image encoder (>= 1 layer).
+        image_strides: Stride of each conv layer (same length as ``image_channels``; each >= 1).
+        image_group_norm_groups: GroupNorm groups after each conv (must divide every
+            ``image_channels`` entry); 0 (the default) disables it: torch's CPU GroupNorm
+            about doubles a training step. GroupNorm is per sample: a batch row's output never
+            depends on the other rows.
+        image_pooling: ``spatial_softmax`` or ``avg``.
+        image_keypoints: Keypoints of the spatial softmax (>= 1; unused by ``avg``).
+        image_feature_dim: Features per camera (and frame) after the encoder's linear layer.
+        image_shared_encoder: One encoder for all cameras (they must have the same shape)
+            instead of one per camera.
+        image_random_shift: Training-only augmentation: each sample's images are padded by this
+            many pixels (edge replicated) and cropped back at a random offset (DrQ / robomimic
+            style; one shift per sample and camera, the same for all its frames), drawn from torch's
+            global RNG. 0 disables it; evaluation never shifts.
         optimizer_lr: AdamW learning rate.
         optimizer_weight_decay: AdamW decoupled weight decay.
         optimizer_grad_clip_norm: Gradient-norm clip used by trainers (0 disables).
@@ -54,6 +88,14 @@ class CrestMLPConfig(PreTrainedConfig):
     dropout: float = 0.0
     layer_norm: bool = False
     loss: str = "mse"
+    image_channels: tuple[int, ...] = (16, 32, 32)
+    image_strides: tuple[int, ...] = (2, 2, 1)
+    image_group_norm_groups: int = 0
+    image_pooling: str = "spatial_softmax"
+    image_keypoints: int = 32
+    image_feature_dim: int = 64
+    image_shared_encoder: bool = False
+    image_random_shift: int = 0
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-6
     optimizer_grad_clip_norm: float = 10.0
@@ -61,7 +103,10 @@ class CrestMLPConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         self.hidden_dims = tuple(int(d) for d in self.hidden_dims)
+        self.image_channels = tuple(int(c) for c in self.image_channels)
+        self.image_strides = tuple(int(s) for s in self.image_strides)
         self._validate_sizes()
+        self._validate_image_encoder()
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation: {self.activation!r} not in {ACTIVATIONS}")
         if self.loss not in LOSSES:
@@ -80,6 +125,30 @@ class CrestMLPConfig(PreTrainedConfig):
         if any(d < 1 for d in self.hidden_dims):
             raise ValueError(f"hidden_dims: all widths must be >= 1, got {self.hidden_dims}")
 
+    def _validate_image_encoder(self) -> None:
+        channels, strides = self.image_channels, self.image_strides
+        if not channels or any(c < 1 for c in channels):
+            raise ValueError(f"image_channels: need >= 1 layer, all >= 1, got {channels}")
+        if len(strides) != len(channels) or any(s < 1 for s in strides):
+            raise ValueError(
+                f"image_strides: need one stride >= 1 per conv layer ({len(channels)}), "
+                f"got {strides}"
+            )
+        groups = self.image_group_norm_groups
+        if groups < 0 or (groups > 0 and any(c % groups for c in channels)):
+            raise ValueError(
+                f"image_group_norm_groups: must be 0 or divide every image_channels entry "
+                f"{channels}, got {groups}"
+            )
+        if self.image_pooling not in IMAGE_POOLINGS:
+            raise ValueError(f"image_pooling: {self.image_pooling!r} not in {IMAGE_POOLINGS}")
+        if self.image_keypoints < 1:
+            raise ValueError(f"image_keypoints: must be >= 1, got {self.image_keypoints}")
+        if self.image_feature_dim < 1:
+            raise ValueError(f"image_feature_dim: must be >= 1, got {self.image_feature_dim}")
+        if self.image_random_shift < 0:
+            raise ValueError(f"image_random_shift: must be >= 0, got {self.image_random_shift}")
+
     def get_optimizer_preset(self) -> AdamWConfig:
         """AdamW with this config's lr, weight decay and gradient clip."""
         return AdamWConfig(
@@ -93,11 +162,27 @@ class CrestMLPConfig(PreTrainedConfig):
         return None
 
     def validate_features(self) -> None:
-        """Require state/env inputs only and an ``action`` output."""
+        """Require STATE/ENV/VISUAL inputs (>= 1 STATE or ENV) and an ``action`` output.
+
+        VISUAL features must be (3, H, W); with ``image_shared_encoder`` all of one shape.
+        """
         inputs = self.input_features or {}
-        bad = [k for k, ft in inputs.items() if ft.type not in (FeatureType.STATE, FeatureType.ENV)]
-        if bad or not inputs:
-            raise ValueError(f"crest_mlp takes only STATE/ENV inputs (>= 1); got {inputs}")
+        allowed = (FeatureType.STATE, FeatureType.ENV, FeatureType.VISUAL)
+        bad = [k for k, ft in inputs.items() if ft.type not in allowed]
+        vector = [k for k, ft in inputs.items() if ft.type in (FeatureType.STATE, FeatureType.ENV)]
+        if bad or not vector:
+            raise ValueError(
+                f"crest_mlp takes STATE/ENV inputs (>= 1) and optional VISUAL ones; got {inputs}"
+            )
+        images = {k: tuple(ft.shape) for k, ft in inputs.items() if ft.type is FeatureType.VISUAL}
+        odd = {k: s for k, s in images.items() if len(s) != 3 or s[0] != 3}
+        if odd:
+            raise ValueError(f"crest_mlp VISUAL inputs must be (3, H, W); got {odd}")
+        if self.image_shared_encoder and len(set(images.values())) > 1:
+            raise ValueError(
+                f"image_shared_encoder needs cameras of one shape; got {images} "
+                "(set image_shared_encoder=false)"
+            )
         if self.action_feature is None:
             raise ValueError("crest_mlp needs an 'action' output feature of type ACTION")
 

@@ -1,14 +1,17 @@
 """``CrestMLPPolicy``: an MLP behaviour-cloning policy in LeRobot's ``PreTrainedPolicy`` form.
 
 Batches are already normalised by the pre-processor; the policy sees and predicts normalised
-values. Observations are ``(B, D)`` (one frame) or ``(B, n_obs_steps, D)``; actions are predicted
-as ``(B, chunk_size, A)``.
+values. State observations are ``(B, D)`` (one frame) or ``(B, n_obs_steps, D)``; images (VISUAL
+features) ``(B, 3, H, W)`` or ``(B, n_obs_steps, 3, H, W)`` float in [0, 1]; actions are
+predicted as ``(B, chunk_size, A)``. No layer couples the rows of a batch (GroupNorm, never
+BatchNorm): row i's output depends on row i's inputs alone.
 """
 
 from __future__ import annotations
 
 from collections import deque
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.configs import FeatureType
@@ -36,8 +39,83 @@ def build_mlp(in_dim: int, out_dim: int, config: CrestMLPConfig) -> nn.Sequentia
     return nn.Sequential(*layers)
 
 
+class SpatialSoftmax(nn.Module):
+    """Soft-argmax keypoints of feature maps (Finn et al. 2016; robomimic's ``SpatialSoftmax``).
+
+    A 1x1 conv maps (N, C, h, w) features to K heat maps; a softmax over each map's h * w cells
+    gives a distribution whose expected (x, y), in [-1, 1] (x left to right, y top to bottom),
+    is the keypoint.
+    """
+
+    def __init__(self, in_channels: int, height: int, width: int, keypoints: int):
+        super().__init__()
+        self.keypoints = nn.Conv2d(in_channels, keypoints, kernel_size=1)
+        pos_x, pos_y = np.meshgrid(np.linspace(-1.0, 1.0, width), np.linspace(-1.0, 1.0, height))
+        grid = np.stack([pos_x.reshape(-1), pos_y.reshape(-1)], axis=1)
+        self.register_buffer("pos_grid", torch.from_numpy(grid).float(), persistent=False)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(N, C, h, w) feature maps -> (N, 2 * K) keypoint coordinates (x0, y0, x1, y1, ...)."""
+        heat = self.keypoints(features)
+        n, k = heat.shape[:2]
+        attention = F.softmax(heat.reshape(n * k, -1), dim=-1)
+        return (attention @ self.pos_grid).reshape(n, 2 * k)
+
+
+class ImageEncoder(nn.Module):
+    """Conv stack + pooling + linear: (N, 3, H, W) images in [0, 1] -> (N, image_feature_dim).
+
+    Images are centred (``x - 0.5``) first; each 3x3 conv (padding 1) is followed by GroupNorm
+    (when ``image_group_norm_groups > 0``) and ReLU; then ``image_pooling`` and a linear layer.
+    """
+
+    def __init__(self, shape: tuple[int, int, int], config: CrestMLPConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = shape[0]
+        for out_ch, stride in zip(config.image_channels, config.image_strides, strict=True):
+            layers.append(nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=stride, padding=1))
+            if config.image_group_norm_groups > 0:
+                layers.append(nn.GroupNorm(config.image_group_norm_groups, out_ch))
+            layers.append(nn.ReLU())
+            in_ch = out_ch
+        self.conv = nn.Sequential(*layers)
+        height, width = shape[1], shape[2]
+        for stride in config.image_strides:
+            height, width = (height - 1) // stride + 1, (width - 1) // stride + 1
+        if config.image_pooling == "spatial_softmax":
+            self.pool: nn.Module = SpatialSoftmax(in_ch, height, width, config.image_keypoints)
+            pooled = 2 * config.image_keypoints
+        else:
+            self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(1))
+            pooled = in_ch
+        self.out = nn.Linear(pooled, config.image_feature_dim)
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(N, 3, H, W) float in [0, 1] -> (N, image_feature_dim)."""
+        return self.out(self.pool(self.conv(images - 0.5)))
+
+
+def random_shift(images: Tensor, pad: int) -> Tensor:
+    """Each sample's frames shifted by one random offset in [-pad, pad] pixels (edges replicated).
+
+    Args:
+        images: (B, T, C, H, W) float; all T frames of a sample get the same shift.
+        pad: Maximum shift, pixels (>= 1).
+
+    Returns:
+        (B, T, C, H, W), the same dtype; the (row, column) offsets, B x 2 integers in
+        [0, 2 * pad], are drawn from torch's global RNG.
+    """
+    b, t, c, h, w = images.shape
+    padded = F.pad(images.reshape(b, t * c, h, w), (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (b, 2)).tolist()
+    crops = [padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)]
+    return torch.stack(crops).reshape(b, t, c, h, w)
+
+
 class CrestMLPPolicy(PreTrainedPolicy):
-    """MLP policy over STATE/ENV features with an optional action-chunk queue."""
+    """MLP policy over STATE/ENV (and VISUAL) features with an optional action-chunk queue."""
 
     config_class = CrestMLPConfig
     name = "crest_mlp"
@@ -47,14 +125,26 @@ class CrestMLPPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         inputs = config.input_features
-        self.input_keys = sorted(
+        self.state_keys = sorted(
             k for k, ft in inputs.items() if ft.type in (FeatureType.STATE, FeatureType.ENV)
         )
-        obs_dim = sum(int(inputs[k].shape[-1]) for k in self.input_keys)
+        self.image_keys = sorted(k for k, ft in inputs.items() if ft.type is FeatureType.VISUAL)
+        self.input_keys = self.state_keys + self.image_keys
+        obs_dim = sum(int(inputs[k].shape[-1]) for k in self.state_keys)
+        obs_dim += len(self.image_keys) * config.image_feature_dim if self.image_keys else 0
         self.action_dim = int(config.action_feature.shape[-1])
+        # Built first, so a state-only config draws exactly the weights it always drew.
         self.net = build_mlp(
             config.n_obs_steps * obs_dim, config.chunk_size * self.action_dim, config
         )
+        self.image_encoders = nn.ModuleDict()
+        if self.image_keys and config.image_shared_encoder:
+            self.image_encoders["shared"] = ImageEncoder(
+                tuple(inputs[self.image_keys[0]].shape), config
+            )
+        elif self.image_keys:
+            for i, key in enumerate(self.image_keys):
+                self.image_encoders[str(i)] = ImageEncoder(tuple(inputs[key].shape), config)
         self.reset()
 
     def get_optim_params(self) -> list[nn.Parameter]:
@@ -66,15 +156,26 @@ class CrestMLPPolicy(PreTrainedPolicy):
         self._obs_queues = {k: deque(maxlen=self.config.n_obs_steps) for k in self.input_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
 
+    def _encoder(self, index: int) -> ImageEncoder:
+        return self.image_encoders["shared" if self.config.image_shared_encoder else str(index)]
+
+    def _frames(self, key: str, x: Tensor, frame_ndim: int) -> Tensor:
+        """``x`` as (B, n_obs_steps, *frame) (a single frame gains the time axis)."""
+        x = x.unsqueeze(1) if x.ndim == frame_ndim + 1 else x
+        if x.ndim != frame_ndim + 2 or x.shape[1] != self.config.n_obs_steps:
+            raise ValueError(f"{key}: expected {self.config.n_obs_steps} frames, got {x.shape}")
+        return x
+
     def _flat_obs(self, batch: dict[str, Tensor]) -> Tensor:
-        """Concatenate inputs to (B, n_obs_steps * obs_dim)."""
-        parts = []
-        for key in self.input_keys:
-            x = batch[key]
-            x = x.unsqueeze(1) if x.ndim == 2 else x
-            if x.shape[1] != self.config.n_obs_steps:
-                raise ValueError(f"{key}: expected {self.config.n_obs_steps} frames, got {x.shape}")
-            parts.append(x)
+        """Concatenate inputs to (B, n_obs_steps * obs_dim): per frame, states then cameras."""
+        parts = [self._frames(k, batch[k], 1) for k in self.state_keys]
+        if self.image_keys:
+            images = [self._frames(k, batch[k], 3) for k in self.image_keys]
+            if self.training and self.config.image_random_shift > 0:
+                images = [random_shift(x, self.config.image_random_shift) for x in images]
+            for i, x in enumerate(images):
+                b, t = x.shape[:2]
+                parts.append(self._encoder(i)(x.flatten(0, 1)).view(b, t, -1))
         return torch.cat(parts, dim=-1).flatten(1)
 
     def _predict(self, batch: dict[str, Tensor]) -> Tensor:

@@ -1,0 +1,188 @@
+"""Offline training from an exported LeRobotDataset: no simulator imported, checkpoint round trip.
+
+Two short lift demos with 32 px agentview / wrist images are exported to a LeRobotDataset; the
+``python -m crest_train.train_offline`` CLI trains an image ``crest_mlp`` for 3 steps on CPU in a
+subprocess that never imports robosuite or MuJoCo; the checkpoint is loaded and rolled out in a
+lift env with the same cameras through the audit's ``run_batch``.
+
+Skipped when no offscreen GL context can be made (set MUJOCO_GL=egl with a GPU, or install
+libosmesa6 for MUJOCO_GL=osmesa).
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+import pytest
+
+from crest_train.audit.rollout import Job, run_batch, stack_obs
+from crest_train.datasets.demo_images import with_images
+from crest_train.datasets.export_lerobot import export_lerobot
+from crest_train.datasets.generate import generate_demos
+from crest_train.envs import cameras
+from crest_train.envs.base import STATE_KEY
+from crest_train.policies import load_policy
+from crest_train.provenance import read_render_record, write_render_record
+from crest_train.tasks import make_env, make_expert
+from crest_train.train_offline import main, read_lerobot_bc
+
+SIZE = 32
+CAMS = ("agentview", "wrist")
+AGENT, WRIST = "observation.images.agentview", "observation.images.wrist"
+INPUTS = f"{STATE_KEY},{AGENT},{WRIST}"
+RENDER = {"reflections": False}
+FRAMES = 8
+OVERRIDES = {"hidden_dims": [32], "image_channels": [8, 8], "image_strides": [2, 1]}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _needs_offscreen_gl():
+    error = cameras.offscreen_gl_error()
+    if error is not None:
+        pytest.skip(f"no offscreen GL backend: {error}")
+
+
+def cam_env():
+    return make_env("lift", cameras=CAMS, camera_size=SIZE)
+
+
+def _short(demo, n: int):
+    return dataclasses.replace(
+        demo,
+        states=demo.states[:n],
+        actions=demo.actions[:n],
+        obs={k: v[:n] for k, v in demo.obs.items()},
+        rewards=demo.rewards[:n],
+        dones=demo.dones[:n],
+    )
+
+
+@pytest.fixture(scope="module")
+def demos():
+    recorded = generate_demos(lambda: make_env("lift"), make_expert("lift"), 2, 0, progress=False)
+    return with_images([_short(d, FRAMES) for d in recorded], cam_env, progress=False)
+
+
+@pytest.fixture(scope="module")
+def dataset(demos, tmp_path_factory):
+    root = tmp_path_factory.mktemp("offline") / "lerobot"
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    written = export_lerobot(demos, root, task_description="lift the cube")
+    write_render_record(written / "meta", list(CAMS), SIZE, RENDER)  # as the export copies it
+    return written
+
+
+def _env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+    env.setdefault("HF_LEROBOT_HOME", tempfile.mkdtemp(prefix="crest_train_lerobot_home_"))
+    return env
+
+
+@pytest.fixture(scope="module")
+def trained(dataset):
+    """The CLI in a subprocess under ``-X importtime``: (checkpoint dir, modules imported)."""
+    out = dataset.parent / "ckpt"
+    argv = [
+        sys.executable,
+        "-X",
+        "importtime",
+        "-m",
+        "crest_train.train_offline",
+        "--dataset",
+        str(dataset),
+        "--policy",
+        "crest_mlp",
+        "--overrides",
+        json.dumps(OVERRIDES),
+        "--steps",
+        "3",
+        "--batch-size",
+        "4",
+        "--device",
+        "cpu",
+        "--out",
+        str(out),
+        "--seed",
+        "1",
+        "--inputs",
+        INPUTS,
+        "--no-progress",
+    ]
+    proc = subprocess.run(argv, capture_output=True, text=True, env=_env(), timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    imported = {
+        line.split("|")[-1].strip()
+        for line in proc.stderr.splitlines()
+        if line.startswith("import time:") and line.count("|") == 2
+    }
+    return out, imported, proc.stdout
+
+
+def test_reads_the_exported_images_exactly(dataset, demos):
+    data = read_lerobot_bc(dataset)
+    assert data[AGENT].dtype == np.uint8 and data[AGENT].shape == (2 * FRAMES, SIZE, SIZE, 3)
+    for key in (AGENT, WRIST, STATE_KEY):
+        np.testing.assert_array_equal(data[key], np.concatenate([d.obs[key] for d in demos]))
+    np.testing.assert_array_equal(data["episode_index"], np.repeat([0, 1], FRAMES))
+    np.testing.assert_array_equal(data["frame_index"], np.tile(np.arange(FRAMES), 2))
+    np.testing.assert_array_equal(
+        data["action"], np.concatenate([d.actions for d in demos]).astype(np.float32)
+    )
+
+
+def test_cli_imports_no_simulator_and_records_the_run(trained, dataset):
+    out, imported, stdout = trained
+    assert {"crest_train.policies.bc", "torch", "lerobot"} <= imported  # the log is read
+    sims = sorted(m for m in imported if m.split(".")[0] in ("robosuite", "mujoco"))
+    assert not sims, sims
+    record = json.loads((out / "train_offline.json").read_text())
+    assert record["steps"] == 3 and record["batch_size"] == 4 and record["device"] == "cpu"
+    assert record["dataset"] == str(dataset.resolve()) and record["seed"] == 1
+    assert record["inputs"] == INPUTS.split(",") and record["frames"] == 2 * FRAMES
+    assert record["episodes"] == 2 and np.isfinite(record["final_loss"])
+    assert record["time_s"] >= record["train_time_s"] > 0
+    assert "3 steps on cpu" in stdout
+    assert read_render_record(out)["render"] == RENDER  # the dataset's render record, carried
+
+
+def test_checkpoint_loads_and_rolls_out_with_the_same_cameras(trained):
+    out = trained[0]
+    policy = load_policy(str(out))
+    record = json.loads((out / "train_offline.json").read_text())
+    assert policy.policy_id == record["policy_id"]  # the weights and stats round-trip exactly
+    features = policy.config.input_features
+    assert list(features) == INPUTS.split(",")
+    assert tuple(features[AGENT].shape) == (3, SIZE, SIZE)
+    env = cam_env()
+    obs = env.reset(seed=3)
+    job = Job({"state_id": "offline"}, env.snapshot(), "none", 0.0, 0, horizon=5)
+    (outcome,) = run_batch([env], policy, [job])
+    assert outcome["status"] == "ok" and outcome["steps"] == 5, outcome
+    # the policy reads the images: blanking them changes its action
+    policy.reset(1)
+    action = policy.act(stack_obs([obs]))[0]
+    policy.reset(1)
+    blank = {**obs, AGENT: np.zeros_like(obs[AGENT]), WRIST: np.zeros_like(obs[WRIST])}
+    assert action.shape == (7,) and np.all(np.abs(action) <= 1)
+    assert not np.array_equal(policy.act(stack_obs([blank]))[0], action)
+    env.close()
+
+
+def test_bad_input_is_one_line_naming_the_option(dataset, tmp_path, capsys):
+    base = ["--dataset", str(dataset), "--steps", "1", "--out", str(tmp_path / "c")]
+    assert main([*base, "--overrides", "{not json"]) == 2
+    assert main([*base, "--overrides", '{"no_such_field": 1}']) == 2
+    assert main([*base, "--inputs", "observation.images.frontview"]) == 2
+    assert main(["--dataset", str(tmp_path), "--steps", "1", "--out", str(tmp_path / "c")]) == 2
+    (tmp_path / "taken").mkdir()
+    assert main(["--dataset", str(dataset), "--steps", "1", "--out", str(tmp_path / "taken")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 5 and all(line.startswith("error: ") for line in err), err
+    assert "--overrides: not JSON" in err[0] and "--overrides: crest_mlp rejected" in err[1]
+    assert "--inputs: the dataset has no observation.images.frontview" in err[2]
+    assert "no LeRobot dataset" in err[3] and "--out" in err[4] and "refusing" in err[4]
+    assert not (tmp_path / "c").exists()
