@@ -33,9 +33,11 @@ class ScriptedPolicy:
         self._make_expert = make_expert
         self.experts = [make_expert() for _ in envs]
         self.policy_id = policy_id
+        self.n_envs = len(envs)
 
     def reset(self, n_envs: int = 1) -> None:
-        """Fresh expert state for every env."""
+        """Fresh expert state for every env (``n_envs`` of them act in the next batch)."""
+        self.n_envs = n_envs
         for e in self.experts:
             e.reset()
 
@@ -43,6 +45,10 @@ class ScriptedPolicy:
         """Fresh expert state for some envs only."""
         for i in np.asarray(env_ids, dtype=int).reshape(-1):
             self.experts[i].reset()
+
+    def needs_images(self) -> np.ndarray:
+        """The expert reads the envs' states, never images: bool (B,) all False."""
+        return np.zeros(self.n_envs, dtype=bool)
 
     def act(self, obs: ObservationBatch) -> np.ndarray:
         """(B, 7) expert actions; B must not exceed the number of bound envs."""

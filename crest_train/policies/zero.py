@@ -31,3 +31,7 @@ class ZeroPolicy:
         """Zeros, float32 (B, action_dim), B read off the first observation array."""
         batch = len(next(iter(obs.values()))) if obs else self.n_envs
         return np.zeros((batch, self.action_dim), dtype=np.float32)
+
+    def needs_images(self) -> np.ndarray:
+        """It reads no observation: bool (B,) all False (the rollout renders nothing)."""
+        return np.zeros(self.n_envs, dtype=bool)
