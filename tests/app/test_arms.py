@@ -38,6 +38,7 @@ def _rows(path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_arms_branch_from_one_base_and_resume(tmp_path):
     run_dir = tmp_path / "run"
     _run([TWINS, "stages=2", f"hydra.run.dir={run_dir}"])

@@ -145,6 +145,7 @@ def test_our_adapter_acts_through_the_convention(checkpoint):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_cli_audits_the_checkpoint_as_it_is(checkpoint, tmp_path):
     run_dir = tmp_path / "run"
     env = {**runs.ENV, "CREST_TRAIN_CACHE": str(tmp_path / "cache")}

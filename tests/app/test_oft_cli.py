@@ -112,6 +112,7 @@ def oft_frames_of_official_start() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_libero_audit_sends_real_images_state_and_instruction(tmp_path):
     from robosuite.utils.transform_utils import quat2axisangle  # what OFT's eval calls
 

@@ -14,6 +14,7 @@ TINY = [*runs.TINY, "task=suite_default"]
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_suite_runs_every_task_and_pools_them(tmp_path):
     run_dir = tmp_path / "run"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}

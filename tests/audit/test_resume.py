@@ -148,6 +148,7 @@ def _policy_rows(path) -> list[dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_killed_audit_resumes_to_the_uninterrupted_metrics(tmp_path):
     """Killed + resumed (serial) equals never interrupted (process pool): rows and metrics."""
     killed = tmp_path / "killed"
