@@ -26,7 +26,7 @@ from crest_train.datasets.generate import generate_demos
 from crest_train.envs import cameras
 from crest_train.envs.base import STATE_KEY
 from crest_train.policies import load_policy
-from crest_train.provenance import read_render_record, write_render_record
+from crest_train.policies.render_record import read_render_record, write_render_record
 from crest_train.tasks import make_env, make_expert
 from crest_train.train_offline import main, read_lerobot_bc
 

@@ -31,9 +31,9 @@ import os
 import sys
 from pathlib import Path
 
+from crest_train.policies.render_record import RENDER_RECORD
+
 FORMATS = ("lerobot", "libero")
-RENDER_RECORD = "render.json"
-"""``provenance.RENDER_RECORD`` (a higher layer: not imported here)."""
 
 
 class ExportError(Exception):

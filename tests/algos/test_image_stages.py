@@ -31,7 +31,7 @@ from crest_train.datasets.generate import bc_arrays, concat_bc  # noqa: E402
 from crest_train.envs import cameras  # noqa: E402
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY  # noqa: E402
 from crest_train.policies.lerobot_policy import LeRobotPolicy  # noqa: E402
-from crest_train.provenance import write_render_record  # noqa: E402
+from crest_train.policies.render_record import write_render_record  # noqa: E402
 from crest_train.states.perturbations import PERTURBATIONS  # noqa: E402
 from crest_train.states.seeds import stable_seed  # noqa: E402
 from crest_train.tasks import make_env  # noqa: E402
