@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -98,6 +100,7 @@ def evaluate(policy, seeds: list[int], n_envs: int, cameras: tuple[str, ...], si
                 break
         successes += won.tolist()
         steps += took.tolist()
+        print(f"eval: {sum(successes)}/{len(successes)}", file=sys.stderr, flush=True)
     for env in envs:
         renders += env.renders
         env.close()
@@ -136,7 +139,7 @@ def train(
     batch_size = batch_size or cfg.get("batch_size", 256)
     bc = {k: data[k] for k in [*keys, "action", "episode_index", "frame_index"]}
     torch.set_num_threads(1)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     policy = POLICIES.make(
         cfg["type"], data=bc, seed=seed, **{**cfg.get("overrides", {}), **overrides}
     )
@@ -149,7 +152,7 @@ def train(
         lr=cfg.get("lr"),
         progress=progress,
     )
-    wall = time.time() - t0
+    wall, cpu = time.time() - t0, time.process_time() - c0
     info = {
         "preset": name,
         "inputs": keys,
@@ -157,6 +160,8 @@ def train(
         "steps": steps,
         "batch_size": batch_size,
         "train_s": round(wall, 1),
+        "train_cpu_s": round(cpu, 1),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
         "loss_first": round(float(np.mean(losses[:20])), 4),
         "loss_last": round(float(np.mean(losses[-100:])), 4),
         "params": sum(p.numel() for p in policy.model.parameters()),
@@ -189,6 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--n-envs", type=int, default=10)
     p.add_argument("--state-baseline", action="store_true")
     p.add_argument("--save", default=None, help="checkpoint directory of the image policy")
+    p.add_argument("--checkpoint", default=None, help="evaluate this saved policy, no training")
     p.add_argument("--progress", action="store_true")
     args = p.parse_args(argv)
 
@@ -202,18 +208,24 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("evaluation seeds overlap the demo seeds")
     overrides = {k: _value(v) for k, v in (s.split("=", 1) for s in args.set)}
     images = [f"observation.images.{c}" for c in CAMERAS]
-    policy, info = train(
-        args.preset,
-        data,
-        [STATE, *images],
-        overrides,
-        args.seed,
-        args.steps,
-        args.batch_size,
-        args.progress,
-    )
+    if args.checkpoint:
+        from crest_train.policies.lerobot_policy import LeRobotPolicy
+
+        policy, info = LeRobotPolicy.from_pretrained(args.checkpoint), {"ckpt": args.checkpoint}
+    else:
+        policy, info = train(
+            args.preset,
+            data,
+            [STATE, *images],
+            overrides,
+            args.seed,
+            args.steps,
+            args.batch_size,
+            args.progress,
+        )
     if args.save:
         policy.save(args.save)
+    print(json.dumps(info), flush=True)
     t0 = time.time()
     info.update(evaluate(policy, seeds, args.n_envs, CAMERAS, args.size))
     info["eval_s"] = round(time.time() - t0, 1)

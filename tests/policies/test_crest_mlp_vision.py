@@ -130,7 +130,7 @@ def test_shared_encoder_needs_one_image_shape(data):
         POLICIES.make("crest_mlp", data=odd, image_shared_encoder=True, **TINY)
 
 
-@pytest.mark.parametrize("pooling", ["spatial_softmax", "avg"])
+@pytest.mark.parametrize("pooling", ["spatial_softmax", "avg", "flatten"])
 def test_group_norm_and_pooling_variants_train(data, pooling):
     policy = POLICIES.make(
         "crest_mlp", data=data, **{**TINY, "image_group_norm_groups": 4, "image_pooling": pooling}

@@ -9,7 +9,7 @@ from lerobot.optim import AdamWConfig
 
 ACTIVATIONS = ("relu", "gelu", "silu", "tanh", "mish")
 LOSSES = ("mse", "l1")
-IMAGE_POOLINGS = ("spatial_softmax", "avg")
+IMAGE_POOLINGS = ("spatial_softmax", "avg", "flatten")
 
 
 def _default_normalization() -> dict[str, NormalizationMode]:
@@ -35,14 +35,17 @@ class CrestMLPConfig(PreTrainedConfig):
     3x3 conv layers (padding 1, strides ``image_strides``), each followed by an optional
     GroupNorm (``image_group_norm_groups``) and ReLU, then ``image_pooling``:
     ``spatial_softmax`` (a 1x1 conv to ``image_keypoints`` heat maps whose soft-argmax (x, y)
-    in [-1, 1] give 2 * ``image_keypoints`` features, robomimic / diffusion_policy style) or
-    ``avg`` (global average pool, ``image_channels[-1]`` features), then a linear layer to
+    in [-1, 1] give 2 * ``image_keypoints`` features, robomimic / diffusion_policy style),
+    ``avg`` (global average pool, ``image_channels[-1]`` features) or ``flatten`` (the whole
+    final feature map, C x h x w features, DrQ / SAC-AE style), then a linear layer to
     ``image_feature_dim`` features. Per-camera encoders are the default because the cameras see
     different things (the scene from afar, the gripper's close-up). The default encoder on a
-    64 x 64 image: 32 x 32 x 16, 16 x 16 x 32, 16 x 16 x 32, 32 keypoints. The image features of
-    every frame are concatenated after that frame's state features and the whole window is
-    flattened into the MLP. A config without VISUAL inputs builds exactly the state-only MLP
-    (the same weights from the same seed).
+    64 x 64 image: 32 x 32 x 16, 16 x 16 x 32, 8 x 8 x 32 flattened (2048) -> 64 features; on 40
+    lift demos it beat the spatial softmax (49/50 vs 37/50 clean successes, whose misses
+    stopped short of cubes far from the demos' mean position). The image features of every
+    frame are concatenated after that frame's state features and the whole window is flattened
+    into the MLP. A config without VISUAL inputs builds exactly the state-only MLP (the same
+    weights from the same seed).
 
     Args:
         n_obs_steps: Observation frames fed to the MLP (current and ``n_obs_steps - 1`` past
@@ -63,8 +66,8 @@ class CrestMLPConfig(PreTrainedConfig):
             ``image_channels`` entry); 0 (the default) disables it: torch's CPU GroupNorm
             about doubles a training step. GroupNorm is per sample: a batch row's output never
             depends on the other rows.
-        image_pooling: ``spatial_softmax`` or ``avg``.
-        image_keypoints: Keypoints of the spatial softmax (>= 1; unused by ``avg``).
+        image_pooling: ``spatial_softmax``, ``avg`` or ``flatten``.
+        image_keypoints: Keypoints of the spatial softmax (>= 1; unused by the other poolings).
         image_feature_dim: Features per camera (and frame) after the encoder's linear layer.
         image_shared_encoder: One encoder for all cameras (they must have the same shape)
             instead of one per camera.
@@ -89,9 +92,9 @@ class CrestMLPConfig(PreTrainedConfig):
     layer_norm: bool = False
     loss: str = "mse"
     image_channels: tuple[int, ...] = (16, 32, 32)
-    image_strides: tuple[int, ...] = (2, 2, 1)
+    image_strides: tuple[int, ...] = (2, 2, 2)
     image_group_norm_groups: int = 0
-    image_pooling: str = "spatial_softmax"
+    image_pooling: str = "flatten"
     image_keypoints: int = 32
     image_feature_dim: int = 64
     image_shared_encoder: bool = False

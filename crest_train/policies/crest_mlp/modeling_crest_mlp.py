@@ -86,9 +86,12 @@ class ImageEncoder(nn.Module):
         if config.image_pooling == "spatial_softmax":
             self.pool: nn.Module = SpatialSoftmax(in_ch, height, width, config.image_keypoints)
             pooled = 2 * config.image_keypoints
-        else:
+        elif config.image_pooling == "avg":
             self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(1))
             pooled = in_ch
+        else:
+            self.pool = nn.Flatten(1)
+            pooled = in_ch * height * width
         self.out = nn.Linear(pooled, config.image_feature_dim)
 
     def forward(self, images: Tensor) -> Tensor:
