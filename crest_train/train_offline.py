@@ -237,6 +237,7 @@ def train_offline(
         raise OfflineError(f"--out {out}: exists; refusing to overwrite it")
     _check_device(device)
     data = read_lerobot_bc(dataset, inputs)
+    render = _render_record(dataset, data)
     read_s = time.time() - t0
     try:
         policy = POLICIES.make(
@@ -278,9 +279,8 @@ def train_offline(
     }
     try:
         policy.save(tmp)
-        render = dataset / "meta" / RENDER_RECORD
-        if render.is_file() and any(k.startswith(IMAGE_PREFIX) for k in record["inputs"]):
-            shutil.copyfile(render, tmp / RENDER_RECORD)
+        if render is not None:
+            (tmp / RENDER_RECORD).write_text(json.dumps(render, indent=1, sort_keys=True))
         record["time_s"] = time.time() - t0
         (tmp / RECORD).write_text(json.dumps(record, indent=1))
         tmp.rename(out)
@@ -288,6 +288,22 @@ def train_offline(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return record
+
+
+def _render_record(dataset: Path, data: dict[str, np.ndarray]) -> dict | None:
+    """The dataset's ``meta/render.json`` if the policy trains on images, else None.
+
+    Read before training, so a malformed one is an OfflineError naming the file.
+    """
+    from crest_train.errors import InputError
+    from crest_train.policies.render_record import read_render_record
+
+    if not any(key.startswith(IMAGE_PREFIX) for key in data):
+        return None
+    try:
+        return read_render_record(dataset / "meta")
+    except InputError as exc:
+        raise OfflineError(str(exc)) from None
 
 
 def _overrides(text: str | None) -> dict:

@@ -12,6 +12,7 @@ libosmesa6 for MUJOCO_GL=osmesa).
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -23,7 +24,6 @@ from crest_train.audit.rollout import Job, run_batch, stack_obs
 from crest_train.datasets.demo_images import with_images
 from crest_train.datasets.export_lerobot import export_lerobot
 from crest_train.datasets.generate import generate_demos
-from crest_train.envs import cameras
 from crest_train.envs.base import STATE_KEY
 from crest_train.policies import load_policy
 from crest_train.policies.render_record import read_render_record, write_render_record
@@ -39,11 +39,7 @@ FRAMES = 8
 OVERRIDES = {"hidden_dims": [32], "image_channels": [8, 8], "image_strides": [2, 1]}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _needs_offscreen_gl():
-    error = cameras.offscreen_gl_error()
-    if error is not None:
-        pytest.skip(f"no offscreen GL backend: {error}")
+pytestmark = pytest.mark.usefixtures("offscreen_gl")
 
 
 def cam_env():
@@ -186,3 +182,14 @@ def test_bad_input_is_one_line_naming_the_option(dataset, tmp_path, capsys):
     assert "--inputs: the dataset has no observation.images.frontview" in err[2]
     assert "no LeRobot dataset" in err[3] and "--out" in err[4] and "refusing" in err[4]
     assert not (tmp_path / "c").exists()
+
+
+def test_a_malformed_render_record_stops_before_training(dataset, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    (copy / "meta" / "render.json").write_text('{"cameras": ["agentview"]}')  # no "render"
+    argv = ["--dataset", str(copy), "--inputs", INPUTS, "--steps", "1", "--out"]
+    assert main([*argv, str(tmp_path / "c")]) == 2
+    (err,) = capsys.readouterr().err.splitlines()
+    assert err.startswith("error: ") and "meta/render.json: render:" in err, err
+    assert not (tmp_path / "c").exists() and not list(tmp_path.glob(".c.partial-*"))

@@ -65,16 +65,23 @@ class SimEnv(Protocol):
         """Start an episode from the task's seeded initial-state distribution."""
         ...
 
-    def step(self, action: np.ndarray) -> Observation:
-        """Apply one control step (7,) and return the fresh observation."""
+    def step(self, action: np.ndarray, images: bool = True) -> Observation:
+        """Apply one control step (7,) and return the fresh observation.
+
+        ``images=False``: the state keys only, no camera render (same physics); rollouts pass
+        it at steps where no policy reads the images (``Policy.needs_images``).
+        """
         ...
 
     def success(self) -> bool:
         """The task predicate on the current state."""
         ...
 
-    def observation(self) -> Observation:
-        """Observation of the current state, refreshed through the path the policy reads."""
+    def observation(self, images: bool = True) -> Observation:
+        """Observation of the current state, refreshed through the path the policy reads.
+
+        ``images=False``: the state keys only (envs without cameras ignore it).
+        """
         ...
 
     def snapshot(self) -> SimState:

@@ -119,6 +119,18 @@ class ResidualPolicy:
         """Start fresh episodes in some environments only (delegated to the base)."""
         self.base.reset_envs(env_ids)
 
+    def needs_images(self) -> np.ndarray:
+        """Whether the next ``act`` reads each env's images: the base's answer, bool (n_envs,).
+
+        The residual net reads only ``obs_keys`` (state arrays, never images), so images are
+        read exactly where the base reads them; a base without ``needs_images`` reads them
+        every step (all True).
+        """
+        if any(key.startswith("observation.images.") for key in self.obs_keys):
+            return np.ones(self.n_envs, dtype=bool)
+        ask = getattr(self.base, "needs_images", None)
+        return np.ones(self.n_envs, dtype=bool) if ask is None else np.asarray(ask(), dtype=bool)
+
     def residual(self, obs: ObservationBatch) -> np.ndarray:
         """The residual net's mean (B, A), residual units (not yet scaled)."""
         x = torch.as_tensor(concat_obs(obs, self.obs_keys))

@@ -28,7 +28,6 @@ from crest_train.algos.dagger import DaggerConfig  # noqa: E402
 from crest_train.algos.dart import DartConfig  # noqa: E402
 from crest_train.datasets.demo_images import with_images  # noqa: E402
 from crest_train.datasets.generate import bc_arrays, concat_bc  # noqa: E402
-from crest_train.envs import cameras  # noqa: E402
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY  # noqa: E402
 from crest_train.policies.lerobot_policy import LeRobotPolicy  # noqa: E402
 from crest_train.policies.render_record import write_render_record  # noqa: E402
@@ -50,11 +49,7 @@ CFG = DartConfig(
 )
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _needs_offscreen_gl():
-    error = cameras.offscreen_gl_error()
-    if error is not None:
-        pytest.skip(f"no offscreen GL backend: {error}")
+pytestmark = pytest.mark.usefixtures("offscreen_gl")
 
 
 def cam_env():

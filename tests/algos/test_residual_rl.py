@@ -137,3 +137,25 @@ def test_save_load_round_trip_and_second_stage_continues(result, ctx, tmp_path):
     )
     assert second.policy is loaded and not isinstance(second.policy.base, ResidualPolicy)
     assert second.policy.policy_id != result.policy.policy_id
+
+
+class _QueuedBase:
+    """A base that reads images only where its queue is empty (as a chunked LeRobotPolicy)."""
+
+    def __init__(self, need):
+        self.need = np.asarray(need, dtype=bool)
+
+    def needs_images(self):
+        return self.need
+
+
+def test_residual_reads_images_where_its_base_does():
+    base = _QueuedBase([True, False, True])
+    policy = ResidualPolicy(base, net=None, scale=1.0)
+    policy.n_envs = 3
+    np.testing.assert_array_equal(policy.needs_images(), [True, False, True])
+    # a base that cannot say reads every step; a residual reading images does too
+    np.testing.assert_array_equal(ResidualPolicy(object(), None, 1.0).needs_images(), [True])
+    seeing = ResidualPolicy(base, None, 1.0, obs_keys=("observation.images.agentview",))
+    seeing.n_envs = 3
+    np.testing.assert_array_equal(seeing.needs_images(), [True, True, True])

@@ -36,11 +36,7 @@ IMAGE_KEYS = tuple(cameras.image_key(c) for c in CAMERAS)
 MAKE_CAM_LIFT = functools.partial(make_env, "lift", cameras=CAMERAS, camera_size=SIZE)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _needs_offscreen_gl():
-    error = cameras.offscreen_gl_error()
-    if error is not None:
-        pytest.skip(f"no offscreen GL backend: {error}")
+pytestmark = pytest.mark.usefixtures("offscreen_gl")
 
 
 class Logged:

@@ -17,7 +17,6 @@ from crest_train.datasets.demo_images import (
     write_cached_images,
 )
 from crest_train.datasets.generate import bc_arrays, concat_bc, record_expert_demo
-from crest_train.envs import cameras
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
 from crest_train.tasks import make_env, make_expert
 
@@ -27,11 +26,7 @@ AGENT, WRIST = "observation.images.agentview", "observation.images.wrist"
 KEY = {"cameras": list(CAMS), "image_size": SIZE, "render": {}}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _needs_offscreen_gl():
-    error = cameras.offscreen_gl_error()
-    if error is not None:
-        pytest.skip(f"no offscreen GL backend: {error}")
+pytestmark = pytest.mark.usefixtures("offscreen_gl")
 
 
 def cam_env():

@@ -17,11 +17,7 @@ SIZE = (48, 64)  # (H, W), non-square to catch a swap
 AGENT, WRIST = "observation.images.agentview", "observation.images.wrist"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _needs_offscreen_gl():
-    error = cameras.offscreen_gl_error()
-    if error is not None:
-        pytest.skip(f"no offscreen GL backend: {error}")
+pytestmark = pytest.mark.usefixtures("offscreen_gl")
 
 
 @pytest.fixture(scope="module")

@@ -21,11 +21,7 @@ DEFAULT = {"reflections": True, "shadows": True, "skybox": True}
 NO_REFLECTIONS = {"reflections": False, "shadows": True, "skybox": True}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _needs_offscreen_gl():
-    error = cameras.offscreen_gl_error()
-    if error is not None:
-        pytest.skip(f"no offscreen GL backend: {error}")
+pytestmark = pytest.mark.usefixtures("offscreen_gl")
 
 
 @pytest.fixture(scope="module")
