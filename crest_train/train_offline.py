@@ -1,4 +1,4 @@
-r"""Train a LeRobot policy offline (on a GPU box) from a LeRobotDataset our export wrote.
+r"""Train a LeRobot policy offline (on a GPU box) from a local LeRobotDataset.
 
 The optional GPU path of a vision policy: a run's collected data (a stage's
 ``checkpoints/<stage>.data.npz``, demos with images) is exported to a LeRobotDataset v3, trained
@@ -13,12 +13,18 @@ the checkpoint is audited back in a run (``policy.checkpoint=<out>``)::
         [--inputs observation.state,observation.images.agentview] [--num-threads 4]
 
 Dataset. A local LeRobotDataset v3 directory (``meta/info.json``, ``data/chunk-*/file-*.parquet``)
-with PNG frames (our export's default: ``export_lerobot(use_videos=False)``; a dataset with MP4
-features is refused). It is read with pyarrow from the parquet files: every 1-D float feature
+with PNG frames (our export's default: ``export_lerobot(use_videos=False)``) or MP4 frames
+(LeRobot's own default, as ``lerobot-record`` writes: ``videos/<key>/chunk-*/file-*.mp4``, several
+episodes per file). It is read with pyarrow from the parquet files: every 1-D float feature
 (``observation.state`` (D,), ``observation.environment_state``, ``action`` (7,)) as float32
 (N, D), every image feature ``observation.images.<camera>`` decoded from its PNG bytes to uint8
 (N, H, W, 3), and ``episode_index`` / ``frame_index`` (N,) int64, rows ordered by the dataset's
-``index``: the BC dataset format of ``crest_train.policies.bc``.
+``index``: the BC dataset format of ``crest_train.policies.bc``. A video feature (``dtype`` video)
+is decoded with PyAV to uint8 (N, H, W, 3) too, each needed MP4 file once, front to back: a row
+gets the frame whose time (``pts * time_base``) is nearest to its episode's
+``videos/<key>/from_timestamp`` (``meta/episodes/*/*.parquet``) plus the row's ``timestamp``,
+within LeRobot's ``tolerance_s`` (1e-4 s), as ``LeRobotDataset`` itself reads it; a row with no
+frame that near is an error naming the file, feature and row. Depth videos are refused.
 
 Training. The policy (``--policy``: ``crest_mlp``, ``act``, ``diffusion``; the type's preset of
 ``crest_train.policies.LEROBOT_PRESETS`` plus ``--overrides``, a JSON object of config fields)
@@ -57,6 +63,8 @@ ACTION_KEY = "action"
 INDEX_KEYS = ("episode_index", "frame_index")
 RECORD = "train_offline.json"
 RENDER_RECORD = "render.json"
+TIMESTAMP_KEY = "timestamp"
+VIDEO_TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s
 
 
 class OfflineError(Exception):
@@ -111,11 +119,44 @@ def _image_column(table, key: str, shape: tuple[int, ...], path: Path) -> np.nda
     return out
 
 
+def _index_column(table, key: str) -> np.ndarray:
+    return np.asarray(table.column(key).to_numpy(), dtype=np.int64).reshape(-1)
+
+
+def _read_rows(files: list[Path], keys: list[str], features: dict) -> dict[str, np.ndarray]:
+    """Columns ``keys`` of every data file, concatenated in file order (N rows).
+
+    Index keys (``episode_index``, ``frame_index``, ``index``) come back int64 (N,), ``timestamp``
+    float64 (N,), image features uint8 (N, H, W, 3), the others float32 (N, D).
+    """
+    import pyarrow.parquet as pq
+
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    for path in files:
+        table = pq.read_table(path, columns=keys)
+        for key in keys:
+            shape = tuple(int(s) for s in features[key].get("shape", ()))
+            if key in (*INDEX_KEYS, "index"):
+                parts[key].append(_index_column(table, key))
+            elif key == TIMESTAMP_KEY:
+                parts[key].append(_float_column(table, key, (), path).astype(np.float64))
+            elif features[key].get("dtype") == "image":
+                parts[key].append(_image_column(table, key, shape, path))
+            else:
+                parts[key].append(_float_column(table, key, shape, path))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
 def read_lerobot_bc(root: str | Path, inputs: list[str] | None = None) -> dict[str, np.ndarray]:
-    """A local LeRobotDataset (PNG frames) as a BC dataset (see the module docstring).
+    """A local LeRobotDataset (PNG or MP4 frames) as a BC dataset (see the module docstring).
+
+    Float and PNG features are read from the data parquet files; a video feature is decoded
+    from its MP4 files (``_video_column``: each file once, front to back), each row getting the
+    frame at its episode's ``from_timestamp`` + its ``timestamp``, as LeRobot's reader does.
 
     Args:
-        root: the dataset directory (``meta/info.json``, ``data/*/*.parquet``).
+        root: the dataset directory (``meta/info.json``, ``data/*/*.parquet``; for video
+            features ``meta/episodes/*/*.parquet`` and the ``video_path`` files).
         inputs: the observation keys to read (default: every ``observation.*`` feature).
 
     Returns:
@@ -123,13 +164,13 @@ def read_lerobot_bc(root: str | Path, inputs: list[str] | None = None) -> dict[s
         ``episode_index`` / ``frame_index`` int64 (N,), ordered by the dataset's ``index``.
 
     Raises:
-        OfflineError: no dataset or no data files; an input it lacks; a video feature; a
-            feature whose values do not fit its declared dtype / shape.
+        OfflineError: no dataset or no data files; an input it lacks; a feature whose values do
+            not fit its declared dtype / shape; a video that is missing, undecodable, a depth
+            map, or has no frame within ``VIDEO_TOLERANCE_S`` of a row's time.
     """
-    import pyarrow.parquet as pq
-
     root = Path(root)
-    features = dataset_info(root)["features"]
+    info = dataset_info(root)
+    features = info["features"]
     observed = [k for k in features if k.startswith("observation.")]
     keys = list(inputs) if inputs else observed
     missing = [k for k in keys if k not in observed]
@@ -137,32 +178,136 @@ def read_lerobot_bc(root: str | Path, inputs: list[str] | None = None) -> dict[s
         raise OfflineError(
             f"--inputs: the dataset has no {', '.join(missing)}; it has {', '.join(observed)}"
         )
-    for key in (ACTION_KEY, *INDEX_KEYS):
+    videos = [k for k in keys if features[k].get("dtype") == "video"]
+    for key in (ACTION_KEY, *INDEX_KEYS, *([TIMESTAMP_KEY] if videos else [])):
         if key not in features:
             raise OfflineError(f"{root}/meta/info.json: features: no {key!r}")
     files = sorted(root.glob("data/*/*.parquet"))
     if not files:
         raise OfflineError(f"--dataset {root}: no data files (data/*/*.parquet)")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*keys, ACTION_KEY, *INDEX_KEYS, "index")}
+    columns = [k for k in keys if k not in videos] + [ACTION_KEY, *INDEX_KEYS, "index"]
+    rows = _read_rows(files, columns + ([TIMESTAMP_KEY] if videos else []), features)
+    for key in videos:
+        rows[key] = _video_column(root, info, key, rows)
+    order = np.argsort(rows["index"], kind="stable")
+    return {k: rows[k][order] for k in (*keys, ACTION_KEY, *INDEX_KEYS)}
+
+
+# ---------------------------------------------------------------------------------------------
+# video features (LeRobot's layout: ``info["video_path"]``, several episodes per MP4 file)
+
+
+def _episode_videos(root: Path, info: dict, key: str) -> dict[int, tuple[Path, float]]:
+    """Episode index -> (its MP4 file of ``key``, its ``from_timestamp`` in that file, s).
+
+    Read from ``meta/episodes/*/*.parquet`` (``videos/<key>/{chunk,file}_index``,
+    ``videos/<key>/from_timestamp``); the file is ``info["video_path"]`` formatted with them.
+    """
+    import pyarrow.parquet as pq
+
+    template = info.get("video_path")
+    if not isinstance(template, str):
+        raise OfflineError(f"{root}/meta/info.json: video_path: missing; {key!r} is a video")
+    files = sorted(root.glob("meta/episodes/*/*.parquet"))
+    if not files:
+        raise OfflineError(f"--dataset {root}: no episode files (meta/episodes/*/*.parquet)")
+    cols = [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
+    where: dict[int, tuple[Path, float]] = {}
     for path in files:
-        table = pq.read_table(path, columns=list(parts))
-        for key in (*keys, ACTION_KEY):
-            spec = features[key]
-            shape = tuple(int(s) for s in spec.get("shape", ()))
-            dtype = spec.get("dtype")
-            if dtype == "video":
+        absent = [c for c in ["episode_index", *cols] if c not in pq.read_schema(path).names]
+        if absent:
+            raise OfflineError(f"{path}: no column {absent[0]!r}")
+        table = pq.read_table(path, columns=["episode_index", *cols]).to_pydict()
+        for ep, chunk, file, start in zip(*table.values(), strict=True):
+            name = template.format(video_key=key, chunk_index=chunk, file_index=file)
+            where[int(ep)] = (root / name, float(start))
+    return where
+
+
+def _video_column(root: Path, info: dict, key: str, rows: dict[str, np.ndarray]) -> np.ndarray:
+    """Video feature ``key`` of the (N) ``rows`` as uint8 (N, H, W, 3).
+
+    Row i's frame is the one of its episode's file nearest in time to the episode's
+    ``from_timestamp`` + ``rows["timestamp"][i]``, within ``VIDEO_TOLERANCE_S``.
+    """
+    spec = info["features"][key]
+    if (spec.get("info") or {}).get("is_depth_map"):
+        raise OfflineError(
+            f"{root}/meta/info.json: feature {key!r} is a depth video; not supported "
+            "(leave it out of --inputs)"
+        )
+    shape = tuple(int(s) for s in spec.get("shape", ()))
+    where = _episode_videos(root, info, key)
+    episodes, inverse = np.unique(rows["episode_index"], return_inverse=True)
+    unknown = [int(e) for e in episodes if int(e) not in where]
+    if unknown:
+        raise OfflineError(f"{root}/meta/episodes: feature {key!r}: no episode {unknown[0]}")
+    names = sorted({where[int(e)][0] for e in episodes})
+    file_of = np.array([names.index(where[int(e)][0]) for e in episodes])[inverse]
+    query = np.array([where[int(e)][1] for e in episodes])[inverse] + rows[TIMESTAMP_KEY]
+    out = np.empty((len(query), *shape), dtype=np.uint8)
+    for f, path in enumerate(names):
+        sel = np.flatnonzero(file_of == f)
+        out[sel], gap = _decode_at(path, key, query[sel], shape)
+        bad = np.flatnonzero(~(gap < VIDEO_TOLERANCE_S))
+        if bad.size:
+            i = sel[bad[0]]
+            raise OfflineError(
+                f"{path}: feature {key!r} row index {rows['index'][i]} (episode "
+                f"{rows['episode_index'][i]}, timestamp {rows[TIMESTAMP_KEY][i]:.6g} s): no frame "
+                f"within tolerance_s={VIDEO_TOLERANCE_S:g} of {query[i]:.6g} s"
+            )
+    return out
+
+
+def _video_frames(path: Path, key: str):
+    """Yield (time s, ``av.VideoFrame``) of MP4 ``path``'s first video stream, decoded in order.
+
+    A frame's time is ``pts * time_base``, as in LeRobot's ``decode_video_frames_pyav``.
+    """
+    import av
+
+    if not path.is_file():
+        raise OfflineError(f"{path}: no such video file (feature {key!r})")
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise OfflineError(f"{path}: no video stream (feature {key!r})")
+            stream = container.streams.video[0]
+            for frame in container.decode(stream):
+                if frame.pts is not None:
+                    yield float(frame.pts * stream.time_base), frame
+    except av.FFmpegError as exc:
+        raise OfflineError(f"{path}: feature {key!r}: not a readable video ({exc})") from None
+
+
+def _decode_at(
+    path: Path, key: str, times: np.ndarray, shape: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The frames of MP4 ``path`` nearest to ``times`` (n,) s: uint8 (n, H, W, 3), gaps (n,) s.
+
+    Decodes the file once, front to back, stopping past the last time; only frames within
+    ``VIDEO_TOLERANCE_S`` of a time are converted to RGB. A time with no such frame keeps gap
+    inf and a black frame (the caller names the row).
+    """
+    order = np.argsort(times, kind="stable")
+    sorted_times = times[order]
+    frames = np.zeros((len(times), *shape), dtype=np.uint8)
+    gap = np.full(len(times), np.inf)
+    for t, frame in _video_frames(path, key):
+        lo, hi = np.searchsorted(sorted_times, [t - VIDEO_TOLERANCE_S, t + VIDEO_TOLERANCE_S])
+        near = order[lo:hi][np.abs(sorted_times[lo:hi] - t) < gap[order[lo:hi]]]
+        if near.size:
+            if (frame.height, frame.width, 3) != shape:
                 raise OfflineError(
-                    f"--dataset {root}: feature {key!r} is stored as video; export with PNG "
-                    "frames (export_lerobot's default, use_videos=False)"
+                    f"{path}: feature {key!r}: frames are {frame.height}x{frame.width}, info "
+                    f"says {list(shape)}"
                 )
-            if dtype == "image":
-                parts[key].append(_image_column(table, key, shape, path))
-            else:
-                parts[key].append(_float_column(table, key, shape, path))
-        for key in (*INDEX_KEYS, "index"):
-            parts[key].append(np.asarray(table.column(key).to_numpy(), dtype=np.int64).reshape(-1))
-    order = np.argsort(np.concatenate(parts.pop("index")), kind="stable")
-    return {k: np.concatenate(v)[order] for k, v in parts.items()}
+            frames[near] = frame.to_ndarray(format="rgb24")
+            gap[near] = np.abs(times[near] - t)
+        if t > sorted_times[-1] + VIDEO_TOLERANCE_S:
+            break
+    return frames, gap
 
 
 # ---------------------------------------------------------------------------------------------
@@ -203,7 +348,7 @@ def train_offline(
     """Train ``policy_type`` on the dataset at ``dataset``; write the checkpoint at ``out``.
 
     Args:
-        dataset: a local LeRobotDataset directory written by ``datasets.export_lerobot``.
+        dataset: a local LeRobotDataset directory (``datasets.export_lerobot``'s or LeRobot's).
         policy_type: a trainable LeRobot type (``crest_train.policies.TRAINABLE``).
         out: the checkpoint directory to create (must not exist).
         steps: optimizer steps (>= 1).
@@ -322,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status (2 on a user error)."""
     p = argparse.ArgumentParser(
         prog="python -m crest_train.train_offline",
-        description="Train a LeRobot policy from an exported LeRobotDataset (no simulator).",
+        description="Train a LeRobot policy from a local LeRobotDataset (no simulator).",
     )
     p.add_argument("--dataset", required=True, type=Path, help="LeRobotDataset directory")
     p.add_argument("--policy", default="crest_mlp", help="LeRobot policy type (crest_mlp, act)")

@@ -5,8 +5,11 @@ Two short lift demos with 32 px agentview / wrist images are exported to a LeRob
 subprocess that never imports robosuite or MuJoCo; the checkpoint is loaded and rolled out in a
 lift env with the same cameras through the audit's ``run_batch``.
 
-Skipped when no offscreen GL context can be made (set MUJOCO_GL=egl with a GPU, or install
-libosmesa6 for MUJOCO_GL=osmesa).
+A dataset LeRobot's own recorder path writes (``LeRobotDataset.create(use_videos=True)``, MP4
+frames, several episodes per file) is read back frame by frame and trained from in process.
+
+The exported-demo tests are skipped when no offscreen GL context can be made (set MUJOCO_GL=egl
+with a GPU, or install libosmesa6 for MUJOCO_GL=osmesa); the video tests need none.
 """
 
 import dataclasses
@@ -39,9 +42,6 @@ FRAMES = 8
 OVERRIDES = {"hidden_dims": [32], "image_channels": [8, 8], "image_strides": [2, 1]}
 
 
-pytestmark = pytest.mark.usefixtures("offscreen_gl")
-
-
 def cam_env():
     return make_env("lift", cameras=CAMS, camera_size=SIZE)
 
@@ -58,7 +58,7 @@ def _short(demo, n: int):
 
 
 @pytest.fixture(scope="module")
-def demos():
+def demos(offscreen_gl):
     recorded = generate_demos(lambda: make_env("lift"), make_expert("lift"), 2, 0, progress=False)
     return with_images([_short(d, FRAMES) for d in recorded], cam_env, progress=False)
 
@@ -193,3 +193,136 @@ def test_a_malformed_render_record_stops_before_training(dataset, tmp_path, caps
     (err,) = capsys.readouterr().err.splitlines()
     assert err.startswith("error: ") and "meta/render.json: render:" in err, err
     assert not (tmp_path / "c").exists() and not list(tmp_path.glob(".c.partial-*"))
+
+
+# ---------------------------------------------------------------------------------------------
+# a dataset written by LeRobot itself, frames as MP4 videos
+
+FRONT = "observation.images.front"
+VIDEO_EPISODES = (12, 15, 9)  # frames per episode, 36 in all
+VIDEO_FPS = 20
+
+
+def _video_frame(n: int) -> np.ndarray:
+    """Frame ``n`` < 36 (uint8 (32, 32, 3)): red / green flat per frame, blue a left-right ramp."""
+    image = np.empty((SIZE, SIZE, 3), dtype=np.uint8)
+    image[..., 0], image[..., 1] = 7 * n, (53 * n) % 256
+    image[..., 2] = 8 * np.arange(SIZE)[None, :]
+    return image
+
+
+def _video_row(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(state float32 (3,), action float32 (7,)) of frame ``n``, distinct per frame."""
+    state = np.array([n, n / 10, -n], dtype=np.float32)
+    return state, (np.linspace(-1, 1, 7) * n / 40).astype(np.float32)
+
+
+def _write_video_dataset(root, video_files_size_in_mb=None):
+    """A LeRobotDataset v3 written by LeRobot's writer with its default MP4 (AV1) encoding."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    hwc = ["height", "width", "channels"]
+    features = {
+        STATE_KEY: {"dtype": "float32", "shape": (3,), "names": None},
+        FRONT: {"dtype": "video", "shape": (SIZE, SIZE, 3), "names": hwc},
+        "action": {"dtype": "float32", "shape": (7,), "names": None},
+    }
+    ds = LeRobotDataset.create(  # its default encoder (libsvtav1); pyav: torchcodec can't load
+        repo_id="test/video",
+        root=root,
+        fps=VIDEO_FPS,
+        features=features,
+        use_videos=True,
+        video_backend="pyav",
+        video_files_size_in_mb=video_files_size_in_mb,
+    )
+    n = 0
+    for length in VIDEO_EPISODES:
+        for _ in range(length):
+            state, action = _video_row(n)
+            ds.add_frame({STATE_KEY: state, FRONT: _video_frame(n), "action": action, "task": "t"})
+            n += 1
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="module")
+def video_datasets(tmp_path_factory):
+    """{MP4 files of the dataset: its root}: LeRobot's default layout, and a file per episode."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    base = tmp_path_factory.mktemp("video")
+    return {
+        1: _write_video_dataset(base / "shared"),
+        len(VIDEO_EPISODES): _write_video_dataset(base / "split", video_files_size_in_mb=1e-6),
+    }
+
+
+@pytest.fixture(scope="module")
+def video_dataset(video_datasets):
+    return video_datasets[1]
+
+
+@pytest.mark.parametrize("n_files", [1, len(VIDEO_EPISODES)])
+def test_reads_lerobot_video_frames_at_their_rows(video_datasets, n_files):
+    root = video_datasets[n_files]
+    assert len(list((root / "videos" / FRONT).glob("chunk-*/file-*.mp4"))) == n_files
+    assert not list(root.rglob("*.png"))  # the frames live only in the MP4s
+    data = read_lerobot_bc(root)
+    total = sum(VIDEO_EPISODES)
+    assert list(data) == [STATE_KEY, FRONT, "action", "episode_index", "frame_index"]
+    assert data[FRONT].dtype == np.uint8 and data[FRONT].shape == (total, SIZE, SIZE, 3)
+    episodes = np.repeat(np.arange(len(VIDEO_EPISODES)), VIDEO_EPISODES)
+    np.testing.assert_array_equal(data["episode_index"], episodes)
+    frames = np.concatenate([np.arange(length) for length in VIDEO_EPISODES])
+    np.testing.assert_array_equal(data["frame_index"], frames)
+    states, actions = zip(*(_video_row(n) for n in range(total)), strict=True)
+    np.testing.assert_array_equal(data[STATE_KEY], np.stack(states))
+    np.testing.assert_array_equal(data["action"], np.stack(actions))
+    written = np.stack([_video_frame(n) for n in range(total)]).astype(np.int16)
+    error = np.abs(data[FRONT].astype(np.int16) - written)
+    print(f"video pixel error: max {error.max()}, mean {error.mean():.3f}")  # AV1: 9, 2.1
+    assert error.mean() < 6 and error.max() < 48, (error.mean(), error.max())
+    # each row's frame is nearest to the frame written at that row: no off-by-one, no shift
+    distance = np.abs(data[FRONT][:, None].astype(np.int16) - written[None]).mean(axis=(2, 3, 4))
+    np.testing.assert_array_equal(distance.argmin(axis=1), np.arange(total))
+
+
+def test_trains_from_a_lerobot_video_dataset(video_dataset, tmp_path, capsys):
+    out = tmp_path / "ckpt"
+    argv = ["--dataset", str(video_dataset), "--overrides", json.dumps(OVERRIDES), "--steps", "2"]
+    status = main([*argv, "--batch-size", "4", "--out", str(out), "--no-progress"])
+    assert status == 0, capsys.readouterr().err
+    record = json.loads((out / "train_offline.json").read_text())
+    assert record["inputs"] == [STATE_KEY, FRONT] and record["steps"] == 2
+    assert record["frames"] == sum(VIDEO_EPISODES) and record["episodes"] == len(VIDEO_EPISODES)
+    assert (out / "model.safetensors").is_file() and np.isfinite(record["final_loss"])
+    assert not (out / "render.json").exists()  # LeRobot writes no render record
+    assert tuple(load_policy(str(out)).config.input_features[FRONT].shape) == (3, SIZE, SIZE)
+
+
+def test_a_video_row_without_a_frame_is_one_line_naming_file_key_and_row(
+    video_dataset, tmp_path, capsys
+):
+    import pyarrow.parquet as pq
+
+    copy = tmp_path / "copy"
+    shutil.copytree(video_dataset, copy)
+    (episodes,) = (copy / "meta" / "episodes").glob("*/*.parquet")
+    table = pq.read_table(episodes)
+    column = f"videos/{FRONT}/from_timestamp"
+    starts = table[column].to_pylist()
+    starts[1] += 0.5 / VIDEO_FPS  # episode 1 is now half a frame off every frame of the file
+    table = table.set_column(table.schema.get_field_index(column), column, [starts])
+    pq.write_table(table, episodes)
+    argv = ["--dataset", str(copy), "--steps", "1", "--out", str(tmp_path / "c")]
+    assert main(argv) == 2
+    (err,) = capsys.readouterr().err.splitlines()
+    first = VIDEO_EPISODES[0]  # the index of episode 1's first row
+    assert err.startswith("error: ") and "file-000.mp4" in err and repr(FRONT) in err, err
+    assert f"row index {first} (episode 1," in err and "tolerance_s=0.0001" in err, err
+    (copy / "videos" / FRONT / "chunk-000" / "file-000.mp4").unlink()
+    assert main(argv) == 2
+    (err,) = capsys.readouterr().err.splitlines()
+    assert "file-000.mp4: no such video file" in err and repr(FRONT) in err, err
+    assert not (tmp_path / "c").exists()
