@@ -6,6 +6,7 @@ excluded from every rate and counted.
 
 from __future__ import annotations
 
+import contextlib
 from collections import defaultdict
 from collections.abc import Sequence
 
@@ -295,6 +296,31 @@ def _twins_and_gaps(per: dict, crest: dict, stages: Sequence[str], upper: float)
             per[s]["vs_twin"]["twin"] = twin
 
 
+def clean_evidence(base: Sequence[dict], stage: Sequence[dict], upper: float) -> dict | None:
+    """The clean rate's one-sided evidence and the recovery-only gain of ``stage`` over ``base``.
+
+    On the states both were audited on (``seed_stats.paired_state_curves``): ``drop`` is the
+    Tango one-sided 95% upper bound of the paired R_0 drop (``seed_stats.clean_drop_upper``;
+    needs one clean rollout per state), ``conditioned`` the AUC gain over [0, ``upper``] on the
+    states both solve clean (``seed_stats.clean_conditioned_gain``). Either is None where it
+    cannot be computed (no common state, no grid point at ``upper``, no state kept). Reported
+    beside the verdict, which is still the two-sided ``clean_tol`` rule (issue 18 replaces it).
+    """
+    from crest_train.audit import seed_stats
+
+    curves = seed_stats.paired_state_curves(stage, base)
+    sig, a, b = curves["sigmas"], curves["a"], curves["b"]
+    if not len(curves["states"]) or 0.0 not in sig:
+        return None
+    clean = list(sig).index(0.0)
+    out: dict = {"n": len(curves["states"]), "drop": None, "conditioned": None}
+    with contextlib.suppress(ValueError):  # several clean rollouts per state: not 0/1
+        out["drop"] = seed_stats.clean_drop_upper(b[:, clean], a[:, clean])
+    with contextlib.suppress(ValueError):  # no state solved clean by both; no point at upper
+        out["conditioned"] = seed_stats.clean_conditioned_gain(sig, a, b, upper)
+    return out
+
+
 def rank_by_gain(per: dict, stages: Sequence[str]) -> dict:
     """The fixed-clean-rate ranking: stages that hold the clean rate, by AUC gain (best first).
 
@@ -351,6 +377,7 @@ def run_metrics(
             m["auc_gain_ci"] = auc_gain_ci(crest[stages[0]], crest[s], auc_upper)
             r0, b0 = m["r_sigma"]["0"]["rate"], base["r_sigma"]["0"]["rate"]
             m["clean_held"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
+            m["clean_evidence"] = clean_evidence(crest[stages[0]], crest[s], auc_upper)
         parent = parents.get(s, stages[j - 1] if j else None)
         prev = per.get(parent) if parent else None
         if prev is not None and "auc" in m and "auc" in prev:

@@ -58,6 +58,26 @@ def stage_table(metrics: dict) -> list[str]:
     return lines
 
 
+def clean_evidence_table(metrics: dict) -> list[str]:
+    """Per later stage: the one-sided bound of its R_0 drop and its clean-conditioned gain."""
+    per, upper = metrics["per_stage"], metrics["auc_upper"]
+    ev = {s: per[s].get("clean_evidence") for s in metrics["stages"][1:]}
+    if not any(ev.values()):
+        return []
+    head = ["stage", "states", "R_0 drops / rises", "R_0 drop, one-sided 95% upper bound"]
+    head += [f"clean-conditioned AUC[0,{upper:g}] gain (95% CI)", "states solved clean by both"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s, e in ev.items():
+        if not e:
+            continue
+        d, c = e.get("drop"), e.get("conditioned")
+        cells = [s, str(e["n"])]
+        cells += [f"{d['n_drop']} / {d['n_rise']}", f"{d['upper']:+.3f}"] if d else ["n/a"] * 2
+        cells += [_gain_cell(c), str(c["n_kept"])] if c else ["n/a", "0"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def _cost(info: dict, stage: str) -> str:
     b = info.get("budgets", {}).get(stage, {}).get("budget")
     if not b:
@@ -344,6 +364,17 @@ def render_markdown(metrics: dict, info: dict) -> str:
         f"{100 * metrics['clean_tol']:g} points of the base stage.",
         "",
     ]
+    evidence = clean_evidence_table(metrics)
+    if evidence:
+        out += ["### Clean rate, one-sided, and recovery alone", ""] + evidence
+        out += [
+            "",
+            "The bound is Tango's score bound on the paired clean outcomes (base vs stage, same "
+            "states): a rise never counts against a stage. The clean-conditioned gain is the AUC "
+            "gain on the states both policies solve from the clean state, so it is recovery "
+            "alone. Neither sets 'clean held' yet (the 2-point rule above does).",
+            "",
+        ]
     ranked = intervention_table(metrics, info)
     if ranked:
         out += ["## Interventions, ranked at a fixed clean rate", ""] + ranked

@@ -84,6 +84,34 @@ def test_run_metrics_gain_and_clean_rule():
     assert d2["auc_gain_prev"] == pytest.approx(d2["auc"] - d1["auc"])
 
 
+def test_clean_evidence_hand_computed(tmp_path):
+    rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10}, 20)
+    rows += _rows("1_dart", {0.0: 18, 0.01: 17, 0.03: 15}, 20)
+    rows += _rows("2_dart", {0.0: 15, 0.01: 15, 0.03: 15}, 20)
+    m = run_metrics(rows, ["0_base", "1_dart", "2_dart"], n_boot=200)
+    e1, e2 = (m["per_stage"][s]["clean_evidence"] for s in ("1_dart", "2_dart"))
+    z2 = 1.6448536269514722**2
+    # 1_dart solves clean the same 18 states: no discordant pair, bound z^2 / (n + z^2)
+    assert (e1["drop"]["n_drop"], e1["drop"]["n_rise"]) == (0, 0)
+    assert e1["drop"]["upper"] == pytest.approx(z2 / (20 + z2))
+    # kept s0..s17; per-state AUC (0.01 (r0 + r1) / 2 + 0.02 (r1 + r3) / 2) / 0.03 is 1 for
+    # (1, 1, 1), 2/3 for (1, 1, 0), 1/6 for (1, 0, 0); gains dart - base: 0 (s0-9),
+    # 1 - 2/3 = 1/3 (s10-14), 2/3 - 1/6 = 1/2 (s15, s16), 0 (s17)
+    c = e1["conditioned"]
+    assert c["n_kept"] == 18 and c["estimate"] == pytest.approx((5 / 3 + 1) / 18)
+    # 2_dart loses s15-s17 clean: 3 drops, no rise -> the one-sided Wilson upper bound of 3/20
+    p, n = 3 / 20, 20
+    wilson = (p + z2 / (2 * n) + (z2 * (p * (1 - p) / n + z2 / (4 * n * n))) ** 0.5) / (1 + z2 / n)
+    assert (e2["drop"]["n_drop"], e2["drop"]["n_rise"]) == (3, 0)
+    assert e2["drop"]["upper"] == pytest.approx(wilson)
+    assert e2["conditioned"]["n_kept"] == 15
+    (tmp_path / "rows.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    build_report(tmp_path)
+    report = (tmp_path / "report.md").read_text()
+    assert "| 1_dart | 20 | 0 / 0 | +0.119 |" in report
+    assert "| 2_dart | 20 | 3 / 0 | " + f"{wilson:+.3f}" + " |" in report
+
+
 def test_branches_rank_by_gain_among_clean_held_stages(tmp_path):
     rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10}, 20)  # R_0 0.90, gap 0.40
     rows += _rows("1_dart", {0.0: 18, 0.01: 17, 0.03: 15}, 20)  # held, big gain
