@@ -1,12 +1,26 @@
 """Session-wide test setup: a private demo cache, so tests never read or fill ~/.cache, and the
-``offscreen_gl`` fixture camera tests share (``pytestmark = pytest.mark.usefixtures(...)``)."""
+``offscreen_gl`` fixture camera tests share (``pytestmark = pytest.mark.usefixtures(...)``).
+
+Under pytest-xdist the workers of one run share one cache dir (cache writes are atomic), so a
+task's scripted demos are reused across workers (two may race on a miss: both write, one wins).
+"""
 
 import os
 import tempfile
 
 import pytest
 
-os.environ.setdefault("CREST_TRAIN_CACHE", tempfile.mkdtemp(prefix="crest_train_test_cache_"))
+
+def _test_cache() -> str:
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if run is None:
+        return tempfile.mkdtemp(prefix="crest_train_test_cache_")
+    path = os.path.join(tempfile.gettempdir(), f"crest_train_test_cache_{run}")
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+os.environ.setdefault("CREST_TRAIN_CACHE", _test_cache())
 
 
 @pytest.fixture(scope="session")
