@@ -296,7 +296,9 @@ def _twins_and_gaps(per: dict, crest: dict, stages: Sequence[str], upper: float)
             per[s]["vs_twin"]["twin"] = twin
 
 
-def clean_evidence(base: Sequence[dict], stage: Sequence[dict], upper: float) -> dict | None:
+def clean_evidence(
+    base: Sequence[dict], stage: Sequence[dict], upper: float, n_boot: int = 10_000
+) -> dict | None:
     """The clean rate's one-sided evidence and the recovery-only gain of ``stage`` over ``base``.
 
     On the states both were audited on (``seed_stats.paired_state_curves``): ``drop`` is the
@@ -317,7 +319,7 @@ def clean_evidence(base: Sequence[dict], stage: Sequence[dict], upper: float) ->
     with contextlib.suppress(ValueError):  # several clean rollouts per state: not 0/1
         out["drop"] = seed_stats.clean_drop_upper(b[:, clean], a[:, clean])
     with contextlib.suppress(ValueError):  # no state solved clean by both; no point at upper
-        out["conditioned"] = seed_stats.clean_conditioned_gain(sig, a, b, upper)
+        out["conditioned"] = seed_stats.clean_conditioned_gain(sig, a, b, upper, n_boot)
     return out
 
 
@@ -377,7 +379,7 @@ def run_metrics(
             m["auc_gain_ci"] = auc_gain_ci(crest[stages[0]], crest[s], auc_upper)
             r0, b0 = m["r_sigma"]["0"]["rate"], base["r_sigma"]["0"]["rate"]
             m["clean_held"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
-            m["clean_evidence"] = clean_evidence(crest[stages[0]], crest[s], auc_upper)
+            m["clean_evidence"] = clean_evidence(crest[stages[0]], crest[s], auc_upper, n_boot)
         parent = parents.get(s, stages[j - 1] if j else None)
         prev = per.get(parent) if parent else None
         if prev is not None and "auc" in m and "auc" in prev:
