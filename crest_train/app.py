@@ -194,10 +194,11 @@ class Runner:
             self.info.setdefault("policy_reached", {})[t] = counts
             self._done_with(tr)
 
-    def audit(self, stage: str, policies: dict) -> None:
+    def audit(self, stage: str, policies: dict, train_seed: int | None = None) -> None:
         """Official starts and the CREST grid of every task for one stage's policies, as rows.
 
-        The base stage also runs the full-horizon control (``audit.full_horizon``).
+        The base stage also runs the full-horizon control (``audit.full_horizon``). With
+        ``train_seeds`` > 1 a trained stage's rows carry their ``train_seed``.
         """
         from crest_train.audit.auditor import run_and_record, stage_jobs
 
@@ -208,8 +209,11 @@ class Runner:
                 a, tr.plan, tr.starts, stage, pid, env0.task, env0.horizon, base, tr.reached
             )
             desc = f"audit {stage}" + (f" {t}" if len(self.tasks) > 1 else "")
+            common = self.common
+            if train_seed is not None and self.cfg.train_seeds > 1:
+                common = {**common, "train_seed": train_seed}
             run_and_record(
-                tr.rollout_envs(a), policies[t], jobs, self.writer, self.common, desc, self.progress
+                tr.rollout_envs(a), policies[t], jobs, self.writer, common, desc, self.progress
             )
             self._done_with(tr)
         self.info["stages"].append(stage)
@@ -217,28 +221,39 @@ class Runner:
     def run_arms(self, base: dict) -> None:
         """Every arm's chain of ``stages`` rounds from the base policies, each round audited.
 
-        With several arms each chain starts from a fresh load of the base checkpoints (stages
-        fine-tune in place), so every arm branches from the same weights.
+        With several arms or ``train_seeds`` > 1, each chain starts from a fresh load of the
+        base checkpoints (stages fine-tune in place), so every chain branches from the same
+        weights. Training seed 0 is the chain ``<i>_<arm>`` as before; seed ``s`` >= 1 is the
+        chain ``<i>_<arm>_s<s>``, whose collection and optimisation draw from
+        :func:`train_seed_root` (``seed``, ``s``) instead of ``seed``.
         """
-        for n, (arm, algo) in enumerate(arm_algos(self.cfg).items()):
-            policies = base if n == 0 else self.base_policies()
-            parent = "0_base"
-            for i in range(1, self.cfg.stages + 1):
-                ts = time.time()
-                name, policies = self.stage(i, policies, arm, algo, parent)
-                if policies is None:  # algo.finetune=external: fine-tuned elsewhere
-                    break
-                self._timed(name, lambda n=name, p=policies: self.audit(n, p), ts)
-                parent = name
+        n = 0
+        for s in range(self.cfg.train_seeds):
+            for arm, algo in arm_algos(self.cfg).items():
+                policies = base if n == 0 else self.base_policies()
+                n, parent = n + 1, "0_base"
+                for i in range(1, self.cfg.stages + 1):
+                    ts = time.time()
+                    name, policies = self.stage(i, policies, arm, algo, parent, s)
+                    if policies is None:  # algo.finetune=external: fine-tuned elsewhere
+                        break
+                    self._timed(name, lambda nm=name, p=policies, s=s: self.audit(nm, p, s), ts)
+                    parent = name
 
-    def stage(self, i: int, policies: dict, arm: str, algo, parent: str) -> tuple[str, dict]:
+    def stage(
+        self, i: int, policies: dict, arm: str, algo, parent: str, train_seed: int = 0
+    ) -> tuple[str, dict]:
         """Train round i of ``arm`` for every task from ``parent``'s policies (or reload them)."""
-        name = f"{i}_{arm}"
+        chain = arm if train_seed == 0 else f"{arm}_s{train_seed}"
+        name = f"{i}_{chain}"
         self.info.setdefault("parents", {})[name] = parent
         self.info.setdefault("arms", {})[name] = arm
+        if self.cfg.train_seeds > 1:
+            self.info.setdefault("train_seeds", {})[name] = train_seed
+        root = train_seed_root(self.cfg.seed, train_seed)
         out, budgets = {}, {}
         for t, tr in self.tasks.items():
-            out[t], budgets[t] = self._stage_task(tr, i, arm, algo, policies[t], parent)
+            out[t], budgets[t] = self._stage_task(tr, i, chain, algo, policies[t], parent, root)
             self._done_with(tr)
         if all(b is not None for b in budgets.values()):
             self.info["budgets"][name] = {
@@ -252,8 +267,13 @@ class Runner:
             return name, None
         return name, out
 
-    def _stage_task(self, tr: TaskRun, i: int, arm: str, algo, policy, parent: str):
-        """One task's round: reload its checkpoint, or train the algo and save the result."""
+    def _stage_task(
+        self, tr: TaskRun, i: int, arm: str, algo, policy, parent: str, seed: int | None = None
+    ):
+        """One task's round: reload its checkpoint, or train the algo and save the result.
+
+        ``arm`` is the chain's name (``<arm>`` or ``<arm>_s<k>``), ``seed`` its root seed.
+        """
         from crest_train.algos import ALGOS
         from crest_train.algos.base import stage_context
         from crest_train.policies import load_policy
@@ -270,7 +290,7 @@ class Runner:
                 tr,
                 algo,
                 policy,
-                self.cfg.seed,
+                self.cfg.seed if seed is None else seed,
                 i,
                 arm,
                 self.writer.path,
@@ -303,6 +323,18 @@ class Runner:
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()
         self.info["stage_times_s"][name] = time.time() - t0
+
+
+def train_seed_root(seed: int, train_seed: int) -> int:
+    """The root seed of training seed ``train_seed`` of a run seeded ``seed``.
+
+    Seed 0 is the run's seed itself (rows of ``train_seeds=1`` runs are unchanged); seed k >= 1
+    is drawn from ``numpy.random.SeedSequence([seed, k])``, so seeds never collide with the
+    rounds' ``seed + 1000 * i``.
+    """
+    if train_seed == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, train_seed]).generate_state(1)[0])
 
 
 def _print_external(stage: str, external: dict) -> None:

@@ -419,6 +419,10 @@ class Config:
     ``{algo: <name>, resets: crest | initial_states}`` (``initial_states``: the arm's twin),
     trained with ``algo``'s shared fields (budgets shared) for ``stages`` rounds as its own
     chain ``1_<arm>``, ``2_<arm>``, ... Empty: one chain of ``algo``."""
+    train_seeds: int = 1
+    """Train every chain this many times from the same base (collection and optimisation seeds
+    derived from ``seed`` and the training seed), each audited on the same matched states and
+    noise seeds: seed 0 is the chain ``<i>_<arm>``, seed k the chain ``<i>_<arm>_s<k>``."""
     seed: int = 0
     progress: bool = True
     name: str = "run"
@@ -433,6 +437,7 @@ class Config:
 
     def __post_init__(self) -> None:
         check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
+        check(self.train_seeds >= 1, "train_seeds", f"must be >= 1, got {self.train_seeds}")
         check(
             self.audit_stage == "0_base" or self.stages == 0,
             "audit_stage",

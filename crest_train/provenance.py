@@ -10,10 +10,11 @@ from pathlib import Path
 
 from crest_train.config import Config, RenderConfig
 
-ROW_NEUTRAL = ("progress", "wandb", "arms")
-"""Top-level config fields that cannot change a row: progress bars, wandb logging, and the list
-of arms (it decides which chains run; each chain's rows depend on ``algo``'s shared fields
-and the arm's name, which rows carry as their stage)."""
+ROW_NEUTRAL = ("progress", "wandb", "arms", "train_seeds")
+"""Top-level config fields that cannot change a row: progress bars, wandb logging, the list
+of arms and the number of training seeds (they decide which chains run; each chain's rows
+depend on ``algo``'s shared fields, the arm's name and its training seed, which rows carry as
+their stage)."""
 
 
 def code_version() -> str:
