@@ -21,10 +21,18 @@ from crest_train.audit.stats import (
 )
 from crest_train.audit.tables import (
     bootstrap_table,
+    eef_auc,
     excluded_state_bounds,
+    fidelity_table,
+    leave_one_task_out,
     per_task_auc,
+    ranking_correlation,
     recovery_given_oracle,
+    recovery_radii,
+    retention_table,
     scale_audit,
+    seed_groups,
+    start_auc,
 )
 from crest_train.config import AuditConfig
 from crest_train.states.ids import row_task, state_task
@@ -66,7 +74,13 @@ def _jsonable(x):
 
 
 def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
-    """R_sigma (Wilson), scale audit, AUC, gap and radius of one stage's crest rows."""
+    """R_sigma (Wilson), scale audit, AUC, gap and radius of one stage's crest rows.
+
+    With the grid holding 0 and ``auc_upper``: ``auc``, ``gap`` (R_0 - R_upper), ``radius``
+    (alpha 0.8), ``radii`` (alpha -> radius, ``tables.RADIUS_ALPHAS``), ``gaps`` (sigma ->
+    R_0 - R_sigma) and ``eef_auc`` (the AUC over the measured EEF displacement,
+    ``tables.eef_auc``; absent when no displacement was measured).
+    """
     by_sigma = _by_sigma(crest)
     r_sigma = {s: _rate(rs) for s, rs in by_sigma.items()}
     out: dict = {
@@ -89,6 +103,10 @@ def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
         up = min(sig, key=lambda s: abs(s - auc_upper))
         out["gap"] = r_sigma[0.0]["rate"] - r_sigma[up]["rate"]
         out["radius"] = recovery_radius(sig, rates)
+        out["radii"] = {f"{a:g}": v for a, v in recovery_radii(sig, rates).items()}
+        out["gaps"] = {f"{s:g}": r_sigma[0.0]["rate"] - r_sigma[s]["rate"] for s in sig if s}
+        with contextlib.suppress(ValueError):  # no EEF displacement measured at auc_upper
+            out["eef_auc"] = eef_auc(crest, auc_upper)
     return out
 
 
@@ -101,6 +119,7 @@ def stage_metrics(
     oracle: Sequence[dict] = (),
     expert_states: dict | None = None,
     tracking: Sequence[dict] = (),
+    per_task_validity: dict | None = None,
 ) -> dict:
     """Metrics of one stage's rows.
 
@@ -116,7 +135,13 @@ def stage_metrics(
         (m, 7) arm-qpos mapping, is given), ``official_start_perturbed`` (sigma -> rate of the
         ``start`` family), ``full_horizon`` (see :func:`full_horizon_metrics`),
         ``policy_reached`` (R_sigma and AUC of the policy-reached held-out states, as
-        :func:`curve_metrics`), ``errors``.
+        :func:`curve_metrics`), ``errors``; and (issue 21) ``seed_groups`` (Table V,
+        ``tables.seed_groups``), ``retention`` (Table X, ``tables.retention_table`` with
+        ``per_task_validity``, task -> valid / candidates), ``loto`` (sigma -> the
+        leave-one-task-out rates and, with one task, the reason there are none),
+        ``fidelity`` (Table XV, ``tables.fidelity_table``), ``start_slice`` (the
+        start-perturbation AUC, ``tables.start_auc``, with ``crest_per_task`` and
+        ``correlation``: Pearson r of per-task start-AUC vs CREST AUC[0, auc_upper]).
     """
     starts = [r for r in rows if r["kind"] == "official_start"]
     official = [r for r in starts if float(r["sigma"]) == 0.0]
@@ -138,6 +163,12 @@ def stage_metrics(
         if any(float(r["sigma"]) == 0.0 for r in crest):
             out["per_task"] = _jsonable(per_task_auc(crest, upper=None))
         out["scale_audit"] = _jsonable(scale_audit(crest, expert_states))
+        out["seed_groups"] = _jsonable(seed_groups(crest))
+        out["retention"] = _jsonable(retention_table(crest, per_task_validity))
+        out["loto"] = _jsonable({s: leave_one_task_out(rs) for s, rs in _by_sigma(crest).items()})
+        out["fidelity"] = _jsonable(fidelity_table(crest))
+    if starts:
+        out["start_slice"] = start_slice(starts, crest, auc_upper)
     if crest and oracle:
         out["oracle"] = oracle_metrics(crest, oracle, seed)
     if crest and tracking:
@@ -149,6 +180,28 @@ def stage_metrics(
             if d["n"] <= n_cand:
                 bounds[s] = excluded_state_bounds(d["k"], d["n"], n_cand)
         out["excluded_bounds"] = bounds
+    return out
+
+
+def start_slice(starts: Sequence[dict], crest: Sequence[dict], auc_upper: float) -> dict:
+    """The start-perturbation AUC and its per-task correlation with CREST's (§VI-C).
+
+    Returns:
+        ``tables.start_auc`` of the official-start rows (JSON keys), plus ``crest_per_task``
+        (task -> CREST AUC over [0, ``auc_upper``]) and ``correlation``
+        (``tables.ranking_correlation`` of per-task start-AUC vs CREST AUC; None without a
+        start-AUC or a CREST AUC).
+    """
+    out = _jsonable(start_auc(starts, auc_upper))
+    out["crest_per_task"], out["correlation"] = {}, None
+    ok = [r for r in crest if r["status"] == "ok"]
+    if out["auc"] is None or not any(abs(float(r["sigma"]) - auc_upper) < 1e-12 for r in ok):
+        return out
+    if not any(float(r["sigma"]) == 0.0 for r in ok):
+        return out
+    pt = per_task_auc(ok, upper=auc_upper)["per_task"]
+    out["crest_per_task"] = {t: v["auc"] for t, v in pt.items()}
+    out["correlation"] = ranking_correlation(out["per_task"], out["crest_per_task"])
     return out
 
 
@@ -347,12 +400,15 @@ def run_metrics(
     n_boot: int = 10_000,
     expert_states: dict | None = None,
     parents: dict[str, str] | None = None,
+    per_task_validity: dict | None = None,
 ) -> dict:
     """Metrics for every stage in order, with AUC gains and the fixed-clean-rate rule.
 
     ``auc_gain_prev`` is against the stage's parent (``parents[stage]``; default the previous
     stage in order), ``auc_gain_base`` against the first (with ``auc_gain_ci``, a paired state
     bootstrap); ``clean_held`` says whether |R_0 - R_0(base)| <= ``clean_tol`` (a fraction).
+    ``start_vs_crest_stages`` is the Pearson r over stages of the start-AUC vs the CREST AUC
+    (``tables.ranking_correlation``; present when some stage has both).
     """
     by_stage = {s: [r for r in rows if r["stage"] == s] for s in stages}
     oracle = [r for r in rows if r["kind"] == "oracle_suffix"]
@@ -366,6 +422,7 @@ def run_metrics(
             oracle=oracle,
             expert_states=expert_states,
             tracking=tracking,
+            per_task_validity=per_task_validity,
         )
         for s in stages
     }
@@ -393,6 +450,15 @@ def run_metrics(
         "clean_tol": clean_tol,
     }
     out["ranking"] = rank_by_gain(per, stages)
+    both = [
+        s
+        for s in stages
+        if "auc" in per[s] and (per[s].get("start_slice") or {}).get("auc") is not None
+    ]
+    if both:
+        out["start_vs_crest_stages"] = ranking_correlation(
+            {s: per[s]["start_slice"]["auc"] for s in both}, {s: per[s]["auc"] for s in both}
+        )
     tasks = per_task_stages(rows, stages, auc_upper)
     if len(tasks) > 1:
         out["per_task_stages"] = tasks

@@ -345,6 +345,186 @@ def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
     return lines
 
 
+def _f(x, fmt: str = ".3f") -> str:
+    """A number, or n/a for None / NaN."""
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+
+def margin_scalars_table(metrics: dict) -> list[str]:
+    """Per stage: the recovery-margin scalars of §III-B (AUC, radius at several alpha, gaps).
+
+    Also the AUC over the measured EEF displacement (§VI-B) and, with several seeds, nothing
+    more: the per-seed groups are in each stage's section.
+    """
+    per, upper = metrics["per_stage"], metrics["auc_upper"]
+    stages = [s for s in metrics["stages"] if "radii" in per[s]]
+    if not stages:
+        return [f"No stage has a grid with 0 and {upper:g}: no AUC, radius or gap."]
+    alphas = sorted({a for s in stages for a in per[s]["radii"]}, key=float)
+    sigmas = sorted({x for s in stages for x in per[s]["gaps"]}, key=float)
+    head = ["stage", f"AUC[0,{upper:g}] over sigma", "AUC over measured EEF (m)"]
+    head += [f"radius, alpha {a}" for a in alphas] + [f"gap R_0 - R_{x}" for x in sigmas]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in stages:
+        m = per[s]
+        e = m.get("eef_auc")
+        eef = "n/a" if not e else f"{e['auc']:.3f} over [0, {e['upper_x']:.4f}]"
+        cells = [s, _f(m.get("auc")), eef] + [_f(m["radii"].get(a), "g") for a in alphas]
+        cells += [_signed(m["gaps"].get(x)) for x in sigmas]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def seed_group_table(metrics: dict, stage: str) -> list[str]:
+    """Per-seed recovery groups, then their mean and spread, per phase and sigma (Table V)."""
+    sg = metrics["per_stage"][stage].get("seed_groups")
+    if not sg or not sg["groups"].get("all"):
+        return ["No CREST rows: no seed groups."]
+    sigmas = sorted({x for g in sg["groups"].values() for x in g}, key=float)
+    head = ["setting"] + [f"sigma {x}" for x in sigmas]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, g in sg["groups"].items():
+        cells = ["all audited phases" if name == "all" else name]
+        for x in sigmas:
+            d = g.get(x)
+            if not d:
+                cells.append("—")
+                continue
+            seeds = ", ".join(f"{100 * v['rate']:.1f}" for v in d["per_seed"].values())
+            cell = f"{100 * d['mean']:.1f}"
+            if d["n_seeds"] > 1:
+                cell += f" ± {100 * d['sd']:.1f} (seeds {seeds})"
+            cells.append(cell)
+        lines.append("| " + " | ".join(cells) + " |")
+    n = max(d["n_seeds"] for g in sg["groups"].values() for d in g.values())
+    lines += [
+        "",
+        f"Mean ± sample sd over noise seeds of the per-seed recovery % over the matched states "
+        f"({n} seed(s) at most; sigma 0 has one clean rollout per state, so one group).",
+    ]
+    return lines
+
+
+def retention_section(metrics: dict, stage: str) -> list[str]:
+    """Task-equal mean, leave-one-task-out range, validity/recovery r per sigma (Table X)."""
+    m = metrics["per_stage"][stage]
+    ret = m.get("retention")
+    if not ret:
+        return ["No CREST rows: no retention table."]
+    n_tasks = len(m.get("per_task", {}).get("per_task", {}))
+    if n_tasks < 2:
+        return [
+            f"One task only ({n_tasks}): task-equal = state-weighted, and leave-one-task-out "
+            "and the validity/recovery correlation need >= 2 and >= 3 tasks."
+        ]
+    lines = [
+        "| sigma | state-weighted | task-equal | LOTO range | validity/recovery r |",
+        "|---|---|---|---|---|",
+    ]
+    for x, d in ret.items():
+        v = d.get("validity_r")
+        r = "n/a (no per-task validity)" if v is None else _f(v["r"], "+.2f")
+        if v is not None and v.get("reason"):
+            r = f"n/a ({v['reason']})"
+        lines.append(
+            f"| {x} | {100 * d['state_weighted']:.1f}% | {100 * d['task_equal']:.1f}% | "
+            f"{100 * d['loto_low']:.1f}-{100 * d['loto_high']:.1f}% | {r} |"
+        )
+    lines += [
+        "",
+        "LOTO: the pooled rate with each task left out in turn; validity: the task's "
+        "expert-suffix valid / candidates.",
+    ]
+    return lines
+
+
+FIDELITY_ROWS = (
+    ("arm qpos (7) L2 mean (rad)", "mean_qpos_l2", ".4f"),
+    ("remaining qpos L2 mean", "mean_other_qpos_l2", ".4f"),
+    ("qvel L2 mean", "mean_qvel_l2", ".4f"),
+    ("controller ctrl L2 mean", "mean_ctrl_l2", ".4f"),
+    ("EEF shift mean (m)", "mean_eef_shift", ".4f"),
+)
+
+
+def fidelity_section(metrics: dict) -> list[str]:
+    """The perturbation fidelity audit of the base stage's rows, per sigma (Table XV)."""
+    stage = metrics["stages"][0] if metrics["stages"] else None
+    fid = metrics["per_stage"][stage].get("fidelity") if stage else None
+    if not fid or not fid["per_sigma"]:
+        missing = fid["missing"] if fid else 0
+        return [f"No rows carry the fidelity fields ({missing} rows without them)."]
+    ps = fid["per_sigma"]
+    sigmas = list(ps)
+    head = ["quantity"] + [f"sigma {x} (n = {ps[x]['n']})" for x in sigmas]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for label, key, fmt in FIDELITY_ROWS:
+        lines.append("| " + " | ".join([label] + [format(ps[x][key], fmt) for x in sigmas]) + " |")
+    for label, key in (
+        ("rows changing arm qpos", "qpos_l2"),
+        ("rows changing remaining qpos", "other_qpos_l2"),
+        ("rows changing qvel", "qvel_l2"),
+        ("rows changing ctrl", "ctrl_l2"),
+    ):
+        cells = [f"{ps[x]['changed_' + key]}/{ps[x]['n']}" for x in sigmas]
+        lines.append("| " + " | ".join([label, *cells]) + " |")
+    cells = [f"{ps[x]['contacts_before']:.1f}/{ps[x]['contacts_after']:.1f}" for x in sigmas]
+    lines.append("| " + " | ".join(["contact count, pre / post", *cells]) + " |")
+    cells = [f"{ps[x]['violations']}/{ps[x]['n']}" for x in sigmas]
+    lines.append("| " + " | ".join(["rows with an arm joint-limit violation", *cells]) + " |")
+    cells = [f"{ps[x]['mean_margin']:.3f} / {ps[x]['min_margin']:.3f}" for x in sigmas]
+    lines.append("| " + " | ".join(["joint-limit margin after, mean / min (rad)", *cells]) + " |")
+    pre = fid.get("pre")
+    lines.append("")
+    if pre:
+        lines.append(
+            f"Pre-states inside the arm joint ranges: {pre['inside']}/{pre['n']} (mean margin "
+            f"{pre['mean_margin']:.3f} rad). A row 'changes' a component when its L2 exceeds "
+            "1e-9. The perturbation precedes the policy, so every stage's rows give this table."
+        )
+    if fid["missing"]:
+        lines.append(f"{fid['missing']} ok rows carry no fidelity fields and are left out.")
+    return lines
+
+
+def start_section(metrics: dict) -> list[str]:
+    """Per stage: perturbed official starts, start-AUC and its per-task r with CREST (§VI-C)."""
+    per = metrics["per_stage"]
+    stages = [s for s in metrics["stages"] if per[s].get("start_slice")]
+    with_auc = [s for s in stages if per[s]["start_slice"]["auc"] is not None]
+    if not with_auc:
+        why = per[stages[0]]["start_slice"].get("reason") if stages else "no official starts"
+        return [f"No start-perturbation rows: {why}."]
+    sigmas = sorted({x for s in with_auc for x in per[s]["start_slice"]["rates"]}, key=float)
+    head = ["stage"] + [f"start R_{x}" for x in sigmas]
+    head += ["start-AUC", "CREST AUC", "tasks", "per-task Pearson r (start vs CREST)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in with_auc:
+        st = per[s]["start_slice"]
+        cells = [s] + [_pct(st["rates"].get(x)) for x in sigmas]
+        cells += [f"{st['auc']:.3f} [0, {st['upper']:g}]", _f(per[s].get("auc"))]
+        c = st.get("correlation")
+        r = "n/a" if c is None else _f(c["r"], "+.2f")
+        if c is not None and c.get("reason"):
+            r = f"n/a ({c['reason']})"
+        cells += [str(len(st["per_task"])), r]
+        lines.append("| " + " | ".join(cells) + " |")
+    across = metrics.get("start_vs_crest_stages")
+    if across and across["n"] < 3:
+        lines += ["", f"Across stages: {across['n']} stage(s), a correlation needs >= 3."]
+    elif across:
+        r = f"n/a ({across['reason']})" if across.get("reason") else f"{across['r']:+.2f}"
+        lines += ["", f"Across stages (start-AUC vs CREST AUC, {across['n']} stages): r = {r}."]
+    lines += [
+        "",
+        "Start-AUC: the normalised trapezoid of the official-start rate over the start grid "
+        "(the `start` family perturbs the arm joints of each official initial state, one noise "
+        "seed per start); r: Pearson over tasks of the per-task start-AUC vs the per-task "
+        f"CREST AUC[0, {metrics['auc_upper']:g}].",
+    ]
+    return lines
+
+
 def render_markdown(metrics: dict, info: dict) -> str:
     """The whole report.md."""
     out = ["# crest_train report", ""]
@@ -375,6 +555,18 @@ def render_markdown(metrics: dict, info: dict) -> str:
             "alone. Neither sets 'clean held' yet (the 2-point rule above does).",
             "",
         ]
+    out += [
+        "### Recovery-margin scalars (§III-B: AUC, radius at several alpha, gaps; §VI-B: AUC "
+        "over measured EEF displacement)",
+        "",
+    ]
+    out += margin_scalars_table(metrics) + [""]
+    out += [
+        "Radius: the largest grid sigma with R_sigma >= alpha R_0 (the paper's default alpha is "
+        "0.8). EEF AUC: each sigma's point placed at its rows' mean measured EEF shift, "
+        "normalised over [0, EEF shift at the AUC's upper sigma].",
+        "",
+    ]
     ranked = intervention_table(metrics, info)
     if ranked:
         out += ["## Interventions, ranked at a fixed clean rate", ""] + ranked
@@ -401,10 +593,16 @@ def render_markdown(metrics: dict, info: dict) -> str:
     out += inputs_section(info)
     out += ["## Core audit (base stage)", ""] + core_table(metrics, info) + [""]
     out += ["## Diagnostic panel", ""] + diagnostic_panel(metrics, info) + [""]
+    out += ["## Start-perturbation slice (§VI-C: start-AUC and its ranking correlation)", ""]
+    out += start_section(metrics) + [""]
+    out += ["## Perturbation fidelity audit (Table XV, base stage)", ""]
+    out += fidelity_section(metrics) + [""]
     for s in metrics["stages"]:
         out += [f"## Stage `{s}`", ""] + ci_table(metrics, s) + [""]
         for title, table in (
             ("Paired deltas", deltas_table(metrics, s)),
+            ("Per-seed recovery groups (Table V)", seed_group_table(metrics, s)),
+            ("Retention sensitivity (Table X)", retention_section(metrics, s)),
             (
                 "Excluded-state bounds (candidates outside the matched set)",
                 bounds_table(metrics, s),
@@ -614,6 +812,16 @@ def audit_bounds(run_dir: Path, info: dict) -> tuple[float, float]:
     return bounds["auc_upper"], bounds["clean_tol"]
 
 
+def per_task_validity(info: dict) -> dict[str, float] | None:
+    """Task -> expert-suffix validity (valid / candidates, a fraction) from ``run_info.json``.
+
+    None when the run recorded no per-task counts (older runs, rows without a run).
+    """
+    per = info.get("per_task") or {}
+    out = {t: c["valid"] / c["candidates"] for t, c in per.items() if c.get("candidates")}
+    return out or None
+
+
 def build_report(run_dir: str | Path) -> dict:
     """Rebuild report.md, metrics.json and the plots of a run from its rows; returns metrics."""
     run_dir = Path(run_dir)
@@ -635,6 +843,7 @@ def build_report(run_dir: str | Path) -> dict:
         n_candidates=info.get("candidates"),
         expert_states=expert_states(run_dir / "verified.json"),
         parents=info.get("parents"),
+        per_task_validity=per_task_validity(info),
     )
     metrics["wall_time_s"] = info.get("wall_time_s")
     for s, b in info.get("budgets", {}).items():  # env steps / labels / grad steps per stage

@@ -8,6 +8,7 @@ rows of one stage, kind and family (and, where a function says so, one sigma).
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 
@@ -17,6 +18,7 @@ from crest_train.audit.stats import (
     outcome_arrays,
     paired_bootstrap_diff,
     paired_outcome_arrays,
+    recovery_radius,
     small_disturbance_auc,
     split_errors,
     state_clustered_bootstrap,
@@ -378,3 +380,213 @@ def bootstrap_table(
         "from_clean": from_clean,
         "errors": errors,
     }
+
+
+def seed_groups(rows: Sequence[dict]) -> dict:
+    """Per-seed recovery groups (Table V; Fig. 1 left "three 85-state seed groups per sigma").
+
+    Each noise seed (``seed_index``) is one group over the matched states; the summary is the
+    mean over seeds of the per-seed rates (the paper's "three-seed mean") and their spread.
+    The grouping is done for all phases together and for each phase (``phase``) alone.
+
+    Args:
+        rows: crest rows of one stage and family, all sigmas (sigma 0 has one seed).
+
+    Returns:
+        ``groups``: ``"all"`` and ``"phase <tau>"`` -> sigma -> ``per_seed`` (seed index ->
+        ``k``, ``n``, ``rate``), ``n_seeds``, ``mean`` (mean of per-seed rates), ``sd``
+        (sample sd over seeds, ddof 1; NaN with one seed), ``min``, ``max`` (fractions);
+        ``errors``.
+    """
+    ok, errors = split_errors(rows)
+
+    def summarise(rs: Sequence[dict]) -> dict:
+        out = {}
+        for sigma, g in sorted(_by(rs, _sigma).items()):
+            per_seed = {
+                int(s): _count(x) for s, x in sorted(_by(g, lambda r: r["seed_index"]).items())
+            }
+            rates = np.array([v["rate"] for v in per_seed.values()], dtype=float)
+            out[sigma] = {
+                "per_seed": per_seed,
+                "n_seeds": int(rates.size),
+                "mean": float(rates.mean()),
+                "sd": float(rates.std(ddof=1)) if rates.size > 1 else float("nan"),
+                "min": float(rates.min()),
+                "max": float(rates.max()),
+            }
+        return out
+
+    groups = {"all": summarise(ok)}
+    phases = _by([r for r in ok if r.get("phase") is not None], lambda r: float(r["phase"]))
+    if len(phases) > 1:
+        for phase, rs in sorted(phases.items()):
+            groups[f"phase {phase:g}"] = summarise(rs)
+    return {"groups": groups, "errors": errors}
+
+
+FIDELITY_CHANGE_TOL = 1e-9
+"""An L2 change at or below this counts as unchanged (float noise of a restore), in the
+quantity's unit."""
+
+_CHANGED = ("qpos_l2", "other_qpos_l2", "qvel_l2", "ctrl_l2")
+
+
+def fidelity_table(rows: Sequence[dict], tol: float = FIDELITY_CHANGE_TOL) -> dict:
+    """The perturbation fidelity audit per sigma (Table XV and Appendix E b).
+
+    Rows carry ``crest_train.states.fidelity.measure_change`` of their perturbation:
+    ``qpos_l2`` (arm qpos, rad), ``other_qpos_l2`` (gripper, objects), ``qvel_l2``,
+    ``ctrl_l2``, ``contacts_before`` / ``contacts_after``, ``joint_limit_violations`` and
+    ``joint_limit_margin`` (after; rad) and ``eef_shift`` (m). Rows without them (runs older
+    than the fidelity fields) are counted under ``missing`` and left out.
+
+    Args:
+        rows: crest rows of one stage and family, all sigmas.
+        tol: an L2 change <= tol counts as unchanged.
+
+    Returns:
+        ``per_sigma``: sigma -> ``n``; ``mean_<q>`` for each L2 quantity and ``eef_shift``;
+        ``changed_<q>`` (rows whose ``<q>`` > tol, count) for the four L2 quantities;
+        ``contacts_before`` / ``contacts_after`` (means); ``violations`` (rows with an arm
+        joint outside its range after, count); ``mean_margin`` / ``min_margin`` (rad, after).
+        ``pre``: the sigma-0 rows (the unperturbed verified states): ``n``, ``inside`` (rows
+        with every arm joint inside its range), ``mean_margin`` (rad); None without sigma 0.
+        ``missing``, ``errors``.
+    """
+    ok, errors = split_errors(rows)
+    have = [r for r in ok if all(k in r for k in (*_CHANGED, "joint_limit_margin"))]
+    per_sigma = {}
+    for sigma, rs in sorted(_by(have, _sigma).items()):
+        entry: dict = {"n": len(rs)}
+        for q in (*_CHANGED, "eef_shift"):
+            entry[f"mean_{q}"] = float(np.mean([r.get(q, 0.0) for r in rs]))
+        for q in _CHANGED:
+            entry[f"changed_{q}"] = int(sum(float(r[q]) > tol for r in rs))
+        for q in ("contacts_before", "contacts_after"):
+            entry[q] = float(np.mean([r.get(q, 0) for r in rs]))
+        entry["violations"] = int(sum(int(r.get("joint_limit_violations", 0)) > 0 for r in rs))
+        margins = [float(r["joint_limit_margin"]) for r in rs]
+        entry["mean_margin"], entry["min_margin"] = float(np.mean(margins)), float(min(margins))
+        per_sigma[sigma] = entry
+    pre = None
+    clean = [r for r in have if _sigma(r) == 0.0]
+    if clean:
+        m = [float(r["joint_limit_margin"]) for r in clean]
+        pre = {
+            "n": len(m),
+            "inside": int(sum(x >= 0.0 for x in m)),
+            "mean_margin": float(np.mean(m)),
+        }
+    return {"per_sigma": per_sigma, "pre": pre, "missing": len(ok) - len(have), "errors": errors}
+
+
+def measured_axis_auc(points: Mapping[float, tuple[float, float]], upper: float) -> dict:
+    """Normalised trapezoid of R over a measured displacement axis (§VI-B "measured EEF").
+
+    The grid is walked in sigma order with each point placed at its measured displacement x
+    (e.g. the mean EEF shift of its rows, m; 0 at sigma 0) instead of at sigma:
+    (1 / x_upper) * sum_i (x_{i+1} - x_i) (R_i + R_{i+1}) / 2 over sigma in [0, upper].
+    With x proportional to sigma it equals the AUC over sigma.
+
+    Args:
+        points: sigma -> (x, rate); must hold sigma 0 and ``upper``.
+        upper: right end of the sigma range (sigma's unit).
+
+    Returns:
+        ``auc``, ``upper_x`` (x at ``upper``), ``monotone`` (x increases with sigma), ``xs``,
+        ``rates`` (in sigma order, up to ``upper``).
+    """
+    sig = sorted(s for s in points if s <= upper + 1e-12)
+    if not sig or sig[0] != 0.0 or not math.isclose(sig[-1], upper, abs_tol=1e-12):
+        raise ValueError(f"measured_axis_auc: sigmas {sorted(points)} must contain 0 and {upper}")
+    x = np.array([points[s][0] for s in sig], dtype=float)
+    r = np.array([points[s][1] for s in sig], dtype=float)
+    if not x[-1] > x[0]:
+        raise ValueError(f"measured_axis_auc: no displacement at sigma {upper} (x = {x[-1]})")
+    area = float(np.sum(np.diff(x) * (r[1:] + r[:-1]) / 2.0))
+    return {
+        "auc": area / float(x[-1] - x[0]),
+        "upper_x": float(x[-1]),
+        "monotone": bool(np.all(np.diff(x) > 0)),
+        "xs": x.tolist(),
+        "rates": r.tolist(),
+    }
+
+
+def eef_auc(rows: Sequence[dict], upper: float = 0.03) -> dict:
+    """The small-disturbance AUC over the measured EEF displacement instead of sigma (§VI-B).
+
+    Each sigma's point sits at the mean ``eef_shift`` (m) of its ok rows, with its pooled
+    rate; see :func:`measured_axis_auc`.
+
+    Args:
+        rows: crest rows of one stage and family (the grid must contain 0 and ``upper``).
+        upper: right end of the sigma range (rad).
+
+    Returns:
+        :func:`measured_axis_auc`'s dict plus ``errors``.
+    """
+    ok, errors = split_errors(rows)
+    points = {
+        s: (float(np.mean([r.get("eef_shift", 0.0) for r in rs])), _count(rs)["rate"])
+        for s, rs in _by(ok, _sigma).items()
+    }
+    return measured_axis_auc(points, upper) | {"errors": errors}
+
+
+def start_auc(rows: Sequence[dict], upper: float = 0.03) -> dict:
+    """The start-perturbation slice: R over perturbed official starts and its AUC (§VI-C).
+
+    The paper perturbs the official initial states (5 per task, sigma {0, 0.01, 0.03}: 49/50,
+    47/50, 42/50, start-AUC 0.913) and compares the per-task start-AUC with CREST's.
+
+    Args:
+        rows: official-start rows of one stage: the unperturbed ones (sigma 0) and the
+            ``start`` family's (sigma > 0, rad).
+        upper: right end of the AUC range; when the start grid lacks it, the grid's largest
+            sigma is used (``upper`` in the result says which).
+
+    Returns:
+        ``rates`` (sigma -> k, n, rate), ``auc``, ``upper``, ``per_task`` (task -> AUC over the
+        same range), ``errors``; ``auc`` None with ``reason`` when there is no perturbed start
+        or no unperturbed one.
+    """
+    ok, errors = split_errors(rows)
+    rates = {s: _count(rs) for s, rs in sorted(_by(ok, _sigma).items())}
+    out: dict = {"rates": rates, "auc": None, "upper": None, "per_task": {}, "errors": errors}
+    grid = list(rates)
+    if 0.0 not in rates or len(grid) < 2:
+        out["reason"] = "no perturbed official starts (audit.start_sigmas is empty)"
+        if 0.0 not in rates:
+            out["reason"] = "no unperturbed official starts"
+        return out
+    hi = upper if any(math.isclose(s, upper, abs_tol=1e-12) for s in grid) else grid[-1]
+    out["upper"] = hi
+    out["auc"] = small_disturbance_auc(grid, [v["rate"] for v in rates.values()], upper=hi)
+    for task, rs in sorted(_by(ok, row_task).items()):
+        t = {s: _count(g)["rate"] for s, g in sorted(_by(rs, _sigma).items())}
+        if 0.0 in t and any(math.isclose(s, hi, abs_tol=1e-12) for s in t):
+            out["per_task"][task] = small_disturbance_auc(list(t), list(t.values()), upper=hi)
+    return out
+
+
+RADIUS_ALPHAS = (0.5, 0.8, 0.9)
+"""Fractions of R_0 at which the recovery radius is reported (the paper's default is 0.8)."""
+
+
+def recovery_radii(sigmas, rates, alphas: Sequence[float] = RADIUS_ALPHAS) -> dict[float, float]:
+    """The grid recovery radius max{sigma : R_sigma >= alpha R_0} at several alpha (§III-B).
+
+    Args:
+        sigmas: grid including 0 (sigma's unit).
+        rates: R_sigma, fractions.
+        alphas: fractions of the clean rate, each in (0, 1].
+
+    Returns:
+        alpha -> radius (sigma's unit; 0.0 when only the clean point qualifies).
+    """
+    bad = [a for a in alphas if not 0.0 < a <= 1.0]
+    if bad:
+        raise ValueError(f"recovery_radii: alphas must be in (0, 1], got {bad}")
+    return {float(a): recovery_radius(sigmas, rates, alpha=a) for a in alphas}

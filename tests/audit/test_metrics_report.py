@@ -257,3 +257,150 @@ def test_full_horizon_and_perturbed_starts_metrics_hand_computed():
     assert (fh["0"]["remaining"]["k"], fh["0"]["full"]["k"]) == (8, 9)
     assert (fh["0.03"]["remaining"]["k"], fh["0.03"]["full"]["k"]) == (5, 7)
     assert m["r_sigma"]["0"]["k"] == 8  # full-horizon rows stay out of the main curve
+
+
+# ------------------------------------------------------ issue 21: the paper's remaining tables
+
+
+def _suite_rows(stage="0_base"):
+    """3 tasks x 2 states (phase 0.75), clean all succeed; sigma 0.03 x 2 seeds: A 4/4, B 2/4
+    (state 0 only), C 0/4; official starts 2 per task, clean all succeed, start sigma 0.03:
+    A 0/2, B 1/2, C 2/2. Fidelity fields: arm qpos L2 = 2.5 sigma, EEF shift = sigma (m)."""
+    rows = []
+    wins = {"A": (0, 1), "B": (0,), "C": ()}
+    for t, won in wins.items():
+        for i in range(2):
+            for sigma, seeds in ((0.0, (0,)), (0.03, (0, 1))):
+                for seed in seeds:
+                    rows.append(
+                        dict(
+                            stage=stage,
+                            kind="crest",
+                            split="audit",
+                            state_id=f"{t}/demo_{i}/tau0.75",
+                            task=t,
+                            phase=0.75,
+                            family="robot_joint",
+                            sigma=sigma,
+                            seed_index=seed,
+                            policy_id=stage,
+                            success=sigma == 0.0 or i in won,
+                            status="ok",
+                            qpos_l2=2.5 * sigma,
+                            other_qpos_l2=0.0,
+                            qvel_l2=0.0,
+                            ctrl_l2=0.0,
+                            contacts_before=3,
+                            contacts_after=4 if sigma else 3,
+                            joint_limit_violations=0,
+                            joint_limit_margin=0.5,
+                            eef_shift=sigma,
+                        )
+                    )
+    start_wins = {"A": 0, "B": 1, "C": 2}
+    for t, k in start_wins.items():
+        for i in range(2):
+            for sigma in (0.0, 0.03):
+                rows.append(
+                    dict(
+                        stage=stage,
+                        kind="official_start",
+                        split="heldout_seeds",
+                        state_id=f"{t}/start/seed{i}",
+                        task=t,
+                        family="start" if sigma else "none",
+                        sigma=sigma,
+                        seed_index=0,
+                        policy_id=stage,
+                        success=sigma == 0.0 or i < k,
+                        status="ok",
+                    )
+                )
+    return rows
+
+
+def test_stage_metrics_new_tables_hand_computed():
+    validity = {"A": 2 / 2, "B": 2 / 3, "C": 2 / 4}
+    m = stage_metrics(_suite_rows(), n_boot=200, per_task_validity=validity)
+    # R_0 = 1, R_0.03 = 6/12: AUC (1 + 0.5) / 2 = 0.75; EEF shift = sigma -> the same AUC
+    assert m["auc"] == pytest.approx(0.75) and m["eef_auc"]["auc"] == pytest.approx(0.75)
+    assert m["gaps"] == {"0.03": pytest.approx(0.5)}
+    assert m["radii"] == {"0.5": 0.03, "0.8": 0.0, "0.9": 0.0} and m["radius"] == 0.0
+    # Table V: both seeds give 3/6
+    sg = m["seed_groups"]["groups"]["all"]["0.03"]
+    assert sg["mean"] == pytest.approx(0.5) and sg["sd"] == 0.0 and sg["n_seeds"] == 2
+    # Table X at 0.03: per task 1, 1/2, 0 -> task-equal 0.5; LOTO: without A 2/8, without C 6/8
+    ret = m["retention"]["0.03"]
+    assert (ret["state_weighted"], ret["task_equal"]) == pytest.approx((0.5, 0.5))
+    assert (ret["loto_low"], ret["loto_high"]) == pytest.approx((0.25, 0.75))
+    # validity (1, 2/3, 1/2) vs recovery (1, 1/2, 0): x*6 = (6, 4, 3) devs (5/3, -1/3, -4/3),
+    # y*2 devs (1, 0, -1): r = 3 / sqrt(42/9 * 2) = 9 / sqrt(84) = 0.981981
+    assert ret["validity_r"]["r"] == pytest.approx(0.981981, abs=1e-6)
+    assert m["loto"]["0.03"]["per_task"]["B"] == pytest.approx(0.5)
+    # Table XV
+    fid = m["fidelity"]["per_sigma"]["0.03"]
+    assert fid["n"] == 12 and fid["mean_qpos_l2"] == pytest.approx(0.075)
+    assert (fid["changed_qpos_l2"], fid["changed_qvel_l2"]) == (12, 0)
+    assert (fid["contacts_before"], fid["contacts_after"]) == (3.0, 4.0)
+    assert m["fidelity"]["pre"] == {"n": 6, "inside": 6, "mean_margin": 0.5}
+    # start slice: pooled (1 + 3/6) / 2 = 0.75; per task A 0.5, B 0.75, C 1.0;
+    # CREST per task A 1, B 0.75, C 0.5: exactly opposite -> r = -1
+    st = m["start_slice"]
+    assert st["auc"] == pytest.approx(0.75) and st["upper"] == 0.03
+    assert st["per_task"] == pytest.approx({"A": 0.5, "B": 0.75, "C": 1.0})
+    assert st["crest_per_task"] == pytest.approx({"A": 1.0, "B": 0.75, "C": 0.5})
+    assert st["correlation"]["r"] == pytest.approx(-1.0)
+
+
+def test_build_report_new_sections(tmp_path):
+    rows = _suite_rows("0_base") + _suite_rows("1_dart")
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    counts = {"A": (2, 2), "B": (2, 3), "C": (2, 4)}
+    info = {
+        "stages": ["0_base", "1_dart"],
+        "per_task": {t: {"valid": v, "candidates": c} for t, (v, c) in counts.items()},
+    }
+    (tmp_path / "run_info.json").write_text(json.dumps(info))
+    m = build_report(tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    for heading in (
+        "Recovery-margin scalars (§III-B",
+        "## Start-perturbation slice (§VI-C",
+        "## Perturbation fidelity audit (Table XV",
+        "### Per-seed recovery groups (Table V)",
+        "### Retention sensitivity (Table X)",
+    ):
+        assert heading in md
+    assert "| 0.03 | 50.0% | 50.0% | 25.0-75.0% | +0.98 |" in md  # Table X row
+    assert "| 0_base | 0.750 | 0.750 over [0, 0.0300] | 0.03 | 0 | 0 | +0.500 |" in md
+    assert "0.750 [0, 0.03] | 0.750 | 3 | -1.00 |" in md  # start-AUC, CREST AUC, r
+    assert "Across stages: 2 stage(s), a correlation needs >= 3." in md
+    assert "| rows changing qvel | 0/6 | 0/12 |" in md
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["per_stage"]["0_base"]["radii"]["0.5"] == 0.03
+    assert m["start_vs_crest_stages"]["n"] == 2
+
+
+def test_report_sections_without_data_say_so(tmp_path):
+    # one task, no start-family rows, rows from before the fidelity fields
+    rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10}, 20)
+    rows = [{**r, "state_id": f"lift/{r['state_id']}/tau0.5"} for r in rows]
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    build_report(tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "One task only (1): task-equal = state-weighted" in md
+    assert "No start-perturbation rows: no perturbed official starts" in md
+    assert "No rows carry the fidelity fields (60 rows without them)." in md
+    # an audit without sigma = auc_upper: no scalars, one line
+    rows = _rows("0_base", {0.0: 18, 0.01: 15}, 20)
+    (tmp_path / "rows.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    build_report(tmp_path)
+    assert "No stage has a grid with 0 and 0.03" in (tmp_path / "report.md").read_text()
+
+
+def test_per_task_validity_from_run_info():
+    from crest_train.audit.report import per_task_validity
+
+    info = {"per_task": {"A": {"valid": 3, "candidates": 4}, "B": {"valid": 0, "candidates": 0}}}
+    assert per_task_validity(info) == {"A": 0.75}
+    assert per_task_validity({}) is None
