@@ -33,10 +33,13 @@ SMALL_DIFFUSION: dict[str, Any] = {
     "num_inference_steps": 10,
     "drop_n_last_frames": 7,
 }
-"""Diffusion Policy small enough for CPU (needs the ``lerobot[diffusion]`` extra)."""
+"""Diffusion Policy small enough for CPU (needs our ``diffusion`` extra: ``diffusers``)."""
 
 REQUIRED_PACKAGES: dict[str, tuple[str, str]] = {
-    "diffusion": ("diffusers", "uv pip install 'lerobot[diffusion]'"),
+    "diffusion": (
+        "diffusers",
+        "uv sync --extra diffusion (or uv pip install 'lerobot[diffusion]')",
+    ),
 }
 """LeRobot policy type -> (a package it needs beyond our dependencies, how to install it)."""
 
@@ -70,7 +73,7 @@ def require_packages(policy_type: str) -> None:
 
     Raises:
         ImportError: ``policy 'diffusion' needs the 'diffusers' package, which is not installed:
-            uv pip install 'lerobot[diffusion]'``.
+            uv sync --extra diffusion (or uv pip install 'lerobot[diffusion]')``.
     """
     from importlib.util import find_spec
 

@@ -1,9 +1,10 @@
 """gymnasium wrapper over a task's ``SimEnv``: sparse success reward, terminated on success.
 
-Importing this module registers one id per task plugin's ``Task.gym_id``:
-``crest_train/Lift-v0``, ``crest_train/Stack-v0``, ``crest_train/PickPlaceCan-v0``,
-``crest_train/Door-v0`` (or name the module in the id:
-``gymnasium.make("crest_train.tasks.gym_env:crest_train/Lift-v0")``).
+One id per task plugin's ``Task.gym_id``: ``crest_train/Lift-v0``, ``crest_train/Stack-v0``,
+``crest_train/PickPlaceCan-v0``, ``crest_train/Door-v0``. ``import crest_train`` registers them
+(``crest_train.GYM_IDS``, string entry points naming :class:`CrestGymEnv` here), so
+``import crest_train, gymnasium; gymnasium.make("crest_train/Lift-v0")`` works; importing this
+module registers them too, from the plugins.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from crest_train import register_gym_envs
 from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY, Observation
 from crest_train.tasks import TASKS, make_env
 
@@ -83,12 +85,4 @@ class CrestGymEnv(gymnasium.Env):
         self.sim_env.close()
 
 
-def _register() -> None:
-    for task, gym_id in GYM_IDS.items():
-        if gym_id not in gymnasium.registry:
-            gymnasium.register(
-                id=gym_id, entry_point=f"{__name__}:CrestGymEnv", kwargs={"task": task}
-            )
-
-
-_register()
+register_gym_envs(GYM_IDS)

@@ -1,8 +1,8 @@
 # LeRobot Diffusion Policy on images + proprioception: SMALL_DIFFUSION (crest_train.policies)
 # with a resnet18 per camera from scratch (GroupNorm, spatial-softmax keypoints, random 56 px
 # crops of 64 px images), pretrained_backbone_weights null: no download. Needs the diffusers
-# package, which crest_train does not install: `uv pip install 'lerobot[diffusion]'`; without it
-# building the policy fails with that one line. Slow on CPU: meant for a GPU.
+# package: `uv sync --extra diffusion`; without it building the policy fails with one line naming
+# it. Slow on CPU: meant for a GPU. The state-only preset: policy=diffusion.
 defaults:
   - policy_schema
 type: diffusion
