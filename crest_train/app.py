@@ -130,7 +130,11 @@ class Runner:
             per_task=per_task,
             subset_hash=matched,
             construction=a.construction,
-            audit={"auc_upper": a.auc_upper, "clean_tol": a.clean_tol},
+            audit={
+                "auc_upper": a.auc_upper,
+                "clean_tol": a.clean_tol,
+                "clean_margin": a.clean_margin,
+            },
         )
         replay = {t: tr.replay for t, tr in self.tasks.items() if tr.replay}
         if replay:

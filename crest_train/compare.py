@@ -52,7 +52,7 @@ def merge_runs(runs: list[Path]) -> tuple[list[dict], dict]:
     info = dict(next((i for i in infos if "0_base" in i.get("stages", [])), infos[0]))
     stages = list(dict.fromkeys(s for i in infos for s in i.get("stages", [])))
     info["stages"] = sorted(stages, key=lambda s: s != "0_base")  # the base first, then in order
-    for key in ("parents", "arms", "budgets", "stage_times_s"):
+    for key in ("parents", "arms", "budgets", "stage_times_s", "train_seeds"):
         info[key] = {k: v for i in infos for k, v in i.get(key, {}).items()}
     info["command"] = "; ".join(i.get("command", "") for i in infos)
     info["runs"] = [str(r) for r in runs]
@@ -60,11 +60,17 @@ def merge_runs(runs: list[Path]) -> tuple[list[dict], dict]:
     return [r for r, _ in rows.values()], info
 
 
-def collect(paths: list[Path], out: Path, clean_tol: float | None = None) -> dict:
+def collect(
+    paths: list[Path],
+    out: Path,
+    clean_tol: float | None = None,
+    clean_margin: float | None = None,
+) -> dict:
     """Merge the runs under ``paths`` into ``out`` (rows, run_info, report); returns metrics.
 
-    ``clean_tol`` (a fraction) replaces the runs' fixed-clean-rate tolerance in the merged
-    report (e.g. to read a ranking at the sampling noise of R_0); None keeps the runs' own.
+    ``clean_margin`` (a fraction) replaces the runs' clean-rate margin (the largest drop the
+    one-sided bound may show) in the merged report, ``clean_tol`` the old two-sided rule's
+    tolerance; None keeps the runs' own.
     """
     from crest_train.audit.report import build_report
 
@@ -76,6 +82,10 @@ def collect(paths: list[Path], out: Path, clean_tol: float | None = None) -> dic
         if not 0 <= clean_tol <= 1:
             raise ValueError(f"--clean-tol is a fraction in [0, 1], got {clean_tol}")
         info["audit"] = {**info.get("audit", {}), "clean_tol": clean_tol}
+    if clean_margin is not None:
+        if not 0 <= clean_margin < 1:
+            raise ValueError(f"--clean-margin is a fraction in [0, 1), got {clean_margin}")
+        info["audit"] = {**info.get("audit", {}), "clean_margin": clean_margin}
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "rows.jsonl.partial"
     tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
@@ -107,12 +117,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("paths", type=Path, nargs="+", help="run dirs or a multirun sweep dir")
     p.add_argument("--out", type=Path, help="output dir (default: <first path>/compare)")
     p.add_argument(
-        "--clean-tol", type=float, help="fixed-clean-rate tolerance, a fraction (default: runs')"
+        "--clean-tol", type=float, help="old two-sided clean-rate tolerance (default: runs')"
+    )
+    p.add_argument(
+        "--clean-margin",
+        type=float,
+        help="clean-rate margin: largest R_0 drop the one-sided bound may show (default: runs')",
     )
     args = p.parse_args(argv)
     out = args.out or args.paths[0] / "compare"
     try:
-        collect(args.paths, out, args.clean_tol)
+        collect(args.paths, out, args.clean_tol, args.clean_margin)
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2

@@ -230,6 +230,11 @@ class AuditConfig:
     official_seed: int = 100_000
     auc_upper: float = 0.03
     clean_tol: float = 0.02
+    """The old two-sided rule |R_0 - R_0(base)| <= clean_tol (a fraction), shown for reference."""
+    clean_margin: float = 0.05
+    """A stage holds the clean rate when the one-sided 95% upper bound of its paired R_0 drop
+    against the base (Tango's score bound) is <= clean_margin, or its R_0 did not fall; rises
+    never fail. With no changed state the bound is z^2 / (n + z^2): 0.05 needs >= 52 states."""
     n_envs: int = 8
     executor: str = "serial"
     """Where audit rollouts step: ``serial`` (this process), ``process`` (``n_workers``
@@ -272,6 +277,11 @@ class AuditConfig:
             f"must be >= 0, got {self.official_starts}",
         )
         check(0 <= self.clean_tol <= 1, "audit.clean_tol", f"is a fraction, got {self.clean_tol}")
+        check(
+            0 <= self.clean_margin < 1,
+            "audit.clean_margin",
+            f"is a fraction in [0, 1), got {self.clean_margin}",
+        )
         check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
         check(self.n_workers >= 1, "audit.n_workers", f"must be >= 1, got {self.n_workers}")
         check(
@@ -390,10 +400,15 @@ class ArmConfig:
 
 @dataclass
 class WandbConfig:
-    """Weights & Biases logging: ``offline`` (default, files in the run dir) or ``disabled``."""
+    """Weights & Biases logging: ``offline`` (default, files in the run dir) or ``disabled``.
+
+    What is logged and how runs are grouped: :mod:`crest_train.logging_wandb`.
+    """
 
     mode: str = "offline"
     project: str = "crest_train"
+    group: str = ""
+    """The wandb group of this run's chains; empty: ``<name>:<run or sweep dir>``."""
 
     def __post_init__(self) -> None:
         check(

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from crest_train.audit.seed_metrics import arm_seed_metrics, clean_verdict, rank_arms
 from crest_train.audit.stats import (
     paired_bootstrap_diff,
     recovery_radius,
@@ -358,8 +359,8 @@ def clean_evidence(
     Tango one-sided 95% upper bound of the paired R_0 drop (``seed_stats.clean_drop_upper``;
     needs one clean rollout per state), ``conditioned`` the AUC gain over [0, ``upper``] on the
     states both solve clean (``seed_stats.clean_conditioned_gain``). Either is None where it
-    cannot be computed (no common state, no grid point at ``upper``, no state kept). Reported
-    beside the verdict, which is still the two-sided ``clean_tol`` rule (issue 18 replaces it).
+    cannot be computed (no common state, no grid point at ``upper``, no state kept). ``drop``
+    sets the clean-rate verdict (``seed_metrics.clean_verdict``).
     """
     from crest_train.audit import seed_stats
 
@@ -376,14 +377,33 @@ def clean_evidence(
     return out
 
 
-def rank_by_gain(per: dict, stages: Sequence[str]) -> dict:
-    """The fixed-clean-rate ranking: stages that hold the clean rate, by AUC gain (best first).
+def headline_gain(m: dict) -> dict | None:
+    """A later stage's headline gain at a fixed clean rate: the clean-conditioned AUC gain.
 
+    That is the gain on the states both the stage and the base solve clean (recovery alone);
+    where it cannot be computed, the plain paired AUC gain, marked ``kind: "plain"``.
+    """
+    c = (m.get("clean_evidence") or {}).get("conditioned")
+    if c and c.get("n"):
+        return {"kind": "clean_conditioned", **c}
+    g = m.get("auc_gain_ci")
+    return {"kind": "plain", **g} if g and g.get("n") else None
+
+
+def rank_by_gain(per: dict, stages: Sequence[str]) -> dict:
+    """The fixed-clean-rate ranking: stages that hold the clean rate, by headline gain.
+
+    The headline gain is :func:`headline_gain` (clean-conditioned where it exists, best first).
     Returns ``{"held": [stage, ...], "not_held": [stage, ...]}``; the base is in neither.
     """
     later = [s for s in stages[1:] if "auc_gain_base" in per[s]]
     held = [s for s in later if per[s].get("clean_held")]
-    held.sort(key=lambda s: -per[s]["auc_gain_base"])
+
+    def key(s: str) -> float:
+        h = per[s].get("headline_gain")
+        return -(h["estimate"] if h else per[s]["auc_gain_base"])
+
+    held.sort(key=key)
     return {"held": held, "not_held": [s for s in later if s not in held]}
 
 
@@ -401,12 +421,19 @@ def run_metrics(
     expert_states: dict | None = None,
     parents: dict[str, str] | None = None,
     per_task_validity: dict | None = None,
+    clean_margin: float = AuditConfig.clean_margin,
+    train_seeds: dict[str, int] | None = None,
 ) -> dict:
     """Metrics for every stage in order, with AUC gains and the fixed-clean-rate rule.
 
     ``auc_gain_prev`` is against the stage's parent (``parents[stage]``; default the previous
     stage in order), ``auc_gain_base`` against the first (with ``auc_gain_ci``, a paired state
-    bootstrap); ``clean_held`` says whether |R_0 - R_0(base)| <= ``clean_tol`` (a fraction).
+    bootstrap); ``clean_held`` is :func:`~crest_train.audit.seed_metrics.clean_verdict`'s: the
+    one-sided 95% bound of the paired R_0 drop is <= ``clean_margin`` or R_0 did not fall
+    (``clean_within_tol`` keeps the old |R_0 - R_0(base)| <= ``clean_tol`` rule);
+    ``headline_gain`` the clean-conditioned AUC gain. With ``train_seeds`` (stage -> training
+    seed) ``arms`` holds the seed-level metrics (``seed_metrics.arm_seed_metrics``) and
+    ``arm_ranking`` their ranking.
     ``start_vs_crest_stages`` is the Pearson r over stages of the start-AUC vs the CREST AUC
     (``tables.ranking_correlation``; present when some stage has both).
     """
@@ -435,8 +462,11 @@ def run_metrics(
             m["auc_gain_base"] = m["auc"] - base["auc"]
             m["auc_gain_ci"] = auc_gain_ci(crest[stages[0]], crest[s], auc_upper)
             r0, b0 = m["r_sigma"]["0"]["rate"], base["r_sigma"]["0"]["rate"]
-            m["clean_held"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
+            m["clean_within_tol"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
             m["clean_evidence"] = clean_evidence(crest[stages[0]], crest[s], auc_upper, n_boot)
+            verdict = clean_verdict(m["clean_evidence"], r0, b0, clean_margin, clean_tol)
+            m["clean_verdict"], m["clean_held"] = verdict, verdict["held"]
+            m["headline_gain"] = headline_gain(m)
         parent = parents.get(s, stages[j - 1] if j else None)
         prev = per.get(parent) if parent else None
         if prev is not None and "auc" in m and "auc" in prev:
@@ -448,8 +478,12 @@ def run_metrics(
         "per_stage": per,
         "auc_upper": auc_upper,
         "clean_tol": clean_tol,
+        "clean_margin": clean_margin,
     }
     out["ranking"] = rank_by_gain(per, stages)
+    if train_seeds:
+        out["arms"] = arm_seed_metrics(crest, per, stages, train_seeds, auc_upper, n_boot)
+        out["arm_ranking"] = rank_arms(out["arms"])
     both = [
         s
         for s in stages

@@ -33,6 +33,23 @@ def _signed(x: float | None) -> str:
     return "—" if x is None else f"{x:+.3f}"
 
 
+def clean_cell(m: dict) -> str:
+    """A later stage's clean-rate verdict in one cell: held or not, and why."""
+    v = m.get("clean_verdict")
+    if not v:
+        return "yes" if m.get("clean_held") else "no"
+    if v["rule"] == "tol":
+        return ("yes" if v["held"] else "no") + f" (|R_0 change| vs {100 * v['tol']:g} pts)"
+    bound = f"bound {v['upper']:+.3f}"
+    if v["upper"] <= v["margin"] + 1e-12:
+        return f"yes ({bound} <= {v['margin']:g})"
+    if v["held"]:  # the bound is above the margin, but R_0 did not fall
+        why = "R_0 rose" if v["drop"] < 0 else "R_0 unchanged"
+        small = f"; n {v['n']} < {v['min_states']}" if v["n"] < v.get("min_states", 0) else ""
+        return f"yes: {why} ({bound}{small})"
+    return f"no ({bound} > {v['margin']:g}; {v['n_drop']} fell, {v['n_rise']} rose)"
+
+
 def stage_table(metrics: dict) -> list[str]:
     """The per-stage comparison table (markdown lines)."""
     stages = metrics["stages"]
@@ -52,8 +69,7 @@ def stage_table(metrics: dict) -> list[str]:
         if ci and ci.get("n"):
             gain += f" [{ci['low']:+.3f}, {ci['high']:+.3f}]"
         cells += [_signed(m.get("auc_gain_prev")), gain]
-        held = m.get("clean_held")
-        cells.append("—" if s == stages[0] else ("yes" if held else "no"))
+        cells.append("—" if s == stages[0] else clean_cell(m))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -92,7 +108,7 @@ def _gain_cell(d: dict | None) -> str:
 
 
 def intervention_table(metrics: dict, info: dict) -> list[str]:
-    """Interventions ranked by AUC gain among the stages that hold the clean rate (markdown).
+    """Interventions ranked by clean-conditioned gain among the stages that hold the clean rate.
 
     Stages that do not hold it come last, marked; ``cost`` is env steps / expert labels /
     gradient steps of the stage (summed over tasks).
@@ -102,7 +118,8 @@ def intervention_table(metrics: dict, info: dict) -> list[str]:
         return []
     sig = ["0", "0.01", f"{upper:g}"]
     head = ["rank", "intervention"] + [f"R_{s}" for s in dict.fromkeys(sig)]
-    head += [f"AUC[0,{upper:g}]", "AUC gain vs base (paired 95% CI)", "task-clustered 95% CI"]
+    head += [f"AUC[0,{upper:g}]", "clean-conditioned gain vs base (95% CI)"]
+    head += ["AUC gain vs base (paired 95% CI)", "task-clustered 95% CI"]
     head += ["gap closed", "vs initial-state twin", "clean held", "cost (env / labels / grad)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = metrics["stages"][0]
@@ -113,10 +130,12 @@ def intervention_table(metrics: dict, info: dict) -> list[str]:
         ci = m.get("auc_gain_ci") or {}
         gap = m.get("gap_closed")
         cells = [r, f"`{s}`"] + [_pct(m["r_sigma"].get(x)) for x in dict.fromkeys(sig)]
-        cells += [f"{m['auc']:.3f}" if "auc" in m else "n/a", _gain_cell(ci)]
+        h = m.get("headline_gain") or {}
+        cells += [f"{m['auc']:.3f}" if "auc" in m else "n/a"]
+        cells += [_gain_cell(h) if h.get("kind") == "clean_conditioned" else "—", _gain_cell(ci)]
         cells += [_gain_cell(ci.get("task_clustered")), "—" if gap is None else f"{gap:.0%}"]
         cells += [_gain_cell(m.get("vs_twin"))]
-        cells += ["—" if s == base else ("yes" if m.get("clean_held") else "**no**")]
+        cells += ["—" if s == base else clean_cell(m)]
         cells.append(_cost(info, s))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
@@ -525,6 +544,54 @@ def start_section(metrics: dict) -> list[str]:
     return lines
 
 
+def _seed_gain_cell(d: dict | None) -> str:
+    if not d:
+        return "—"
+    if "error" in d:
+        return "n/a"
+    per = ", ".join(f"{v:+.3f}" for v in d["per_seed"].values())
+    return f"{d['estimate']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] (seeds {per})"
+
+
+def arm_seed_section(metrics: dict) -> list[str]:
+    """Arms trained over several training seeds: seed-level gains, twin comparison, clean rate."""
+    arms, upper = metrics.get("arms"), metrics["auc_upper"]
+    if not arms or max(m["n_seeds"] for m in arms.values()) < 2:
+        return []
+    rank = metrics.get("arm_ranking") or {"held": list(arms), "not_held": []}
+    head = ["rank", "arm (seed-0 stage)", "seeds", "clean-conditioned gain vs base"]
+    head += [f"AUC[0,{upper:g}] gain vs base", "gap closed (per seed)"]
+    head += ["clean-conditioned vs twin", "AUC vs twin", "seeds beating the twin"]
+    head += ["clean held (seeds)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    order = [(str(i + 1), k) for i, k in enumerate(rank["held"])]
+    order += [("not held", k) for k in rank["not_held"]]
+    for r, k in order:
+        m = arms[k]
+        gaps = m["gap_closed"]
+        per = ", ".join("—" if g is None else f"{g:.0%}" for g in gaps["per_seed"])
+        gap = "—" if gaps["mean"] is None else f"{gaps['mean']:.0%} ({per})"
+        wins = (m.get("vs_twin") or {}).get("wins")
+        cells = [r, f"`{k}`", str(m["n_seeds"]), _seed_gain_cell(m["conditioned_base"])]
+        cells += [_seed_gain_cell(m["gain_base"]), gap]
+        cells += [_seed_gain_cell(m.get("conditioned_twin")), _seed_gain_cell(m.get("vs_twin"))]
+        cells += [f"{wins['wins']}/{wins['n_seeds']}" if wins else "—"]
+        c = m["clean"]
+        cells += [("yes" if c["held"] else "**no**") + f" ({c['held_seeds']}/{c['n_seeds']})"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Each arm is trained once per training seed from the same base and audited on the same "
+        "matched states and noise seeds. Gains are the mean over seeds of the paired per-state "
+        "AUC gains, with a two-level percentile interval (95%: seeds drawn with replacement, "
+        "then states, task-stratified on a suite; the clean-conditioned gain keeps each seed's "
+        "states that both policies solve clean, states nested in seeds). 'seeds beating the "
+        "twin': seeds whose paired gain over the twin's same seed is > 0. An arm holds the "
+        "clean rate when every seed does.",
+    ]
+    return lines
+
+
 def render_markdown(metrics: dict, info: dict) -> str:
     """The whole report.md."""
     out = ["# crest_train report", ""]
@@ -540,8 +607,11 @@ def render_markdown(metrics: dict, info: dict) -> str:
     out += ["", "R_sigma pools the noise seeds: n = states x seeds for sigma > 0.", ""]
     out += [
         f"AUC is the normalised trapezoid of R_sigma over [0, {metrics['auc_upper']:g}] "
-        "including the matched clean point. 'clean held': R_0 within "
-        f"{100 * metrics['clean_tol']:g} points of the base stage.",
+        "including the matched clean point. 'clean held': the one-sided 95% upper bound of the "
+        "paired R_0 drop against the base (Tango's score bound) is within "
+        f"{metrics.get('clean_margin', 0.05):g} (`audit.clean_margin`), or R_0 did not fall: "
+        "a rise never fails. With no state changed the bound is z^2 / (n + z^2), so below "
+        "the state count shown an unchanged stage holds only because nothing fell.",
         "",
     ]
     evidence = clean_evidence_table(metrics)
@@ -552,7 +622,7 @@ def render_markdown(metrics: dict, info: dict) -> str:
             "The bound is Tango's score bound on the paired clean outcomes (base vs stage, same "
             "states): a rise never counts against a stage. The clean-conditioned gain is the AUC "
             "gain on the states both policies solve from the clean state, so it is recovery "
-            "alone. Neither sets 'clean held' yet (the 2-point rule above does).",
+            "alone: it is the headline gain 'at a fixed clean rate'.",
             "",
         ]
     out += [
@@ -572,13 +642,17 @@ def render_markdown(metrics: dict, info: dict) -> str:
         out += ["## Interventions, ranked at a fixed clean rate", ""] + ranked
         out += [
             "",
-            "Ranked by AUC gain among the stages whose R_0 stays within "
-            f"{100 * metrics['clean_tol']:g} points of the base; 'gap closed' is the share of "
+            "Ranked by the clean-conditioned AUC gain (the AUC gain on the states both the "
+            "stage and the base solve clean: recovery alone) among the stages that hold the "
+            "clean rate; the plain paired gain is beside it; 'gap closed' is the share of "
             f"the base's R_0 - R_{metrics['auc_upper']:g} gap closed at "
             f"sigma {metrics['auc_upper']:g}; 'vs initial-state twin' is the paired AUC "
             "difference against the same algo reset only to the train demos' initial states.",
             "",
         ]
+    arms = arm_seed_section(metrics)
+    if arms:
+        out += ["## Arms over training seeds", ""] + arms + [""]
     if info.get("base_training"):
         out += ["## Base policy training", "", "| task | demos | frames | BC steps | time (s) |"]
         out += ["|---|---|---|---|---|"]
@@ -798,6 +872,18 @@ def scale_table(metrics: dict, stage: str) -> list[str]:
     return lines
 
 
+def audit_value(run_dir: Path, info: dict, key: str):
+    """One ``audit`` field of the run: ``config.json``'s, else ``run_info.json``'s, else default.
+
+    ``run_info.json``'s ``audit`` carries older records' values and a comparison's overrides
+    (``crest-compare --clean-tol / --clean-margin``).
+    """
+    path = run_dir / "config.json"
+    saved = json.loads(path.read_text()).get("audit", {}) if path.exists() else {}
+    merged = {**info.get("audit", {}), **saved}
+    return merged.get(key, getattr(AuditConfig, key))
+
+
 def audit_bounds(run_dir: Path, info: dict) -> tuple[float, float]:
     """The run's ``(auc_upper, clean_tol)``: AUC range upper end (family unit, rad) and clean tol.
 
@@ -844,6 +930,8 @@ def build_report(run_dir: str | Path) -> dict:
         expert_states=expert_states(run_dir / "verified.json"),
         parents=info.get("parents"),
         per_task_validity=per_task_validity(info),
+        clean_margin=audit_value(run_dir, info, "clean_margin"),
+        train_seeds=info.get("train_seeds"),
     )
     metrics["wall_time_s"] = info.get("wall_time_s")
     for s, b in info.get("budgets", {}).items():  # env steps / labels / grad steps per stage

@@ -127,7 +127,10 @@ def _by_train_seed(rows: Sequence[dict]) -> dict:
 
 
 def seed_state_gains(
-    rows_arm: Sequence[dict], rows_other: Sequence[dict], upper: float = 0.03
+    rows_arm: Sequence[dict],
+    rows_other: Sequence[dict],
+    upper: float = 0.03,
+    clean_only: bool = False,
 ) -> dict:
     """Per-(training seed, state) AUC gains arm - other: the input of :func:`seed_state_bootstrap`.
 
@@ -137,10 +140,15 @@ def seed_state_gains(
     left out. Only states with a full ok grid on both sides in every paired seed are kept, so
     every seed has the same matched set (as :func:`seed_state_bootstrap`'s ``"crossed"`` needs).
 
+    With ``clean_only`` each seed keeps instead the states both sides solve from the clean state
+    (sigma-0 rate 1 on both: the clean-conditioned gain, recovery alone), which differ from seed
+    to seed, so bootstrap them with ``design="nested"``.
+
     Args:
         rows_arm: crest rows of the arm, all its training seeds.
         rows_other: crest rows of the base (one run) or of the twin (the same ``train_seed``s).
         upper: AUC range [0, upper], in sigma's unit; the grid must contain 0 and ``upper``.
+        clean_only: keep, per seed, only the states both sides solve clean.
 
     Returns:
         ``gains`` (n,) per-state AUC(arm) - AUC(other); ``train_seeds``, ``states``, ``tasks``
@@ -159,12 +167,23 @@ def seed_state_gains(
         c = paired_state_curves(arm[s], rows)
         grid = _grid(fn, c["sigmas"], upper) if len(c["states"]) else c["sigmas"]
         gain = _aucs(grid, c["a"], upper) - _aucs(grid, c["b"], upper)
-        cells = zip(c["tasks"].tolist(), gain.tolist(), strict=True)
-        per[s] = dict(zip(c["states"].tolist(), cells, strict=True))
-    common = sorted(set.intersection(*(set(d) for d in per.values())))
+        keep = np.ones(len(gain), dtype=bool)
+        if clean_only and len(gain):
+            clean = int(np.flatnonzero(grid == 0.0)[0])
+            keep = (c["a"][:, clean] == 1.0) & (c["b"][:, clean] == 1.0)
+        cells = zip(c["tasks"][keep].tolist(), gain[keep].tolist(), strict=True)
+        per[s] = dict(zip(c["states"][keep].tolist(), cells, strict=True))
+    if clean_only:
+        keys = [(s, st) for s in per for st in sorted(per[s])]
+        common = sorted({st for _, st in keys})
+    else:
+        common = sorted(set.intersection(*(set(d) for d in per.values())))
+        keys = [(s, st) for s in per for st in common]
     if not common:
-        raise ValueError(f"{fn}: no state has a full ok grid on both sides in every train_seed")
-    keys = [(s, st) for s in per for st in common]
+        what = (
+            "is solved clean by both sides in any" if clean_only else "has a full ok grid in every"
+        )
+        raise ValueError(f"{fn}: no state {what} train_seed")
     seen = {str(r["state_id"]) for r in (*rows_arm, *rows_other)}
     return {
         "gains": np.array([per[s][st][1] for s, st in keys], dtype=float),
@@ -369,12 +388,15 @@ def clean_held(drop_upper: float, margin: float = 0.05, drop: float | None = Non
 
     One-sided: a rise of R_0 lowers the bound and never counts against a stage (unlike the
     two-sided |R_0 - R_0(base)| <= tol rule). Passing the point estimate ``drop`` makes every
-    stage whose R_0 rose hold outright, even on a set too small for its bound to reach the margin.
+    stage whose R_0 did not fall (rose, or stayed equal) hold outright, even on a set too small
+    for its bound to reach the margin (with no changed state the bound is z^2 / (n + z^2):
+    0.063 on 40 states); otherwise a stage that gained one clean state would hold while one
+    that changed nothing would not.
 
     Args:
         drop_upper: upper confidence bound of R_0(base) - R_0(stage) (:func:`clean_drop_upper`).
         margin: largest tolerated drop, a fraction in [0, 1).
-        drop: optional point estimate of the drop; a negative one (a rise) holds.
+        drop: optional point estimate of the drop; one <= 0 (a rise, or no change) holds.
 
     Returns:
         True when the clean rate held.
@@ -385,7 +407,7 @@ def clean_held(drop_upper: float, margin: float = 0.05, drop: float | None = Non
         raise ValueError(f"clean_held: margin must be in [0, 1), got {margin}")
     if drop is not None and not math.isfinite(drop):
         raise ValueError(f"clean_held: drop must be finite or None, got {drop}")
-    return bool(drop_upper <= margin + 1e-12 or (drop is not None and drop < 0.0))
+    return bool(drop_upper <= margin + 1e-12 or (drop is not None and drop <= 0.0))
 
 
 # --------------------------------------------------------------------------------------------

@@ -31,6 +31,11 @@ def test_two_training_seeds_branch_from_one_base_on_one_grid(tmp_path):
     assert info["stages"] == ["0_base", "1_dart", "1_dart_s1"]
     assert info["train_seeds"] == {"1_dart": 0, "1_dart_s1": 1}
     assert info["arms"]["1_dart_s1"] == "dart" and info["parents"]["1_dart_s1"] == "0_base"
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    arm = metrics["arms"]["1_dart"]  # the seed-level comparison of the report
+    assert arm["stages"] == ["1_dart", "1_dart_s1"] and arm["n_seeds"] == 2
+    assert set(arm["gain_base"]["per_seed"]) == {"0", "1"}
+    assert "## Arms over training seeds" in (tmp_path / "report.md").read_text()
 
     rows = runs.read_rows(tmp_path / "rows.jsonl")
     by_stage: dict[str, list[dict]] = {}

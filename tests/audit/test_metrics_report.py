@@ -113,25 +113,42 @@ def test_clean_evidence_hand_computed(tmp_path):
 
 
 def test_branches_rank_by_gain_among_clean_held_stages(tmp_path):
+    # _rows: the first k states succeed, so the paired clean tables are known by hand
     rows = _rows("0_base", {0.0: 18, 0.01: 15, 0.03: 10}, 20)  # R_0 0.90, gap 0.40
-    rows += _rows("1_dart", {0.0: 18, 0.01: 17, 0.03: 15}, 20)  # held, big gain
-    rows += _rows("1_dart_twin", {0.0: 19, 0.01: 16, 0.03: 11}, 20)  # R_0 0.95: +5 points, held
-    rows += _rows("1_bc", {0.0: 17, 0.01: 16, 0.03: 12}, 20)  # 0.85: 5 points down
-    rows += _rows("1_dagger", {0.0: 20, 0.01: 20, 0.03: 20}, 20)  # best AUC, R_0 up 10 points
+    rows += _rows("1_dart", {0.0: 18, 0.01: 17, 0.03: 15}, 20)  # R_0 unchanged
+    rows += _rows("1_dart_twin", {0.0: 19, 0.01: 16, 0.03: 11}, 20)  # one state rose
+    rows += _rows("1_bc", {0.0: 17, 0.01: 16, 0.03: 12}, 20)  # one state fell
+    rows += _rows("1_dagger", {0.0: 20, 0.01: 20, 0.03: 20}, 20)  # two rose, best AUC
     stages = ["0_base", "1_dart", "1_dart_twin", "1_bc", "1_dagger"]
     parents = {s: "0_base" for s in stages[1:]}
     m = run_metrics(rows, stages, clean_tol=0.05, parents=parents, n_boot=200)
     per = m["per_stage"]
-    # |R_0 - 0.90| <= 0.05 holds for dart (0), twin (+0.05), bc (-0.05); not dagger (+0.10).
-    assert [per[s]["clean_held"] for s in stages[1:]] == [True, True, True, False]
-    assert m["ranking"]["not_held"] == ["1_dagger"]
-    gains = {s: per[s]["auc_gain_base"] for s in stages[1:]}
-    assert m["ranking"]["held"] == sorted(m["ranking"]["held"], key=lambda s: -gains[s])
-    assert m["ranking"]["held"][0] == "1_dart"
+    # the one-sided margin rule (0.05): on 20 states no bound reaches 0.05 (z^2 / (20 + z^2) =
+    # 0.119), so dart (unchanged), the twin (+1) and dagger (+2) hold because R_0 did not fall;
+    # bc (one drop, no rise: Wilson bound of 1/20, 0.19) does not. Rises never fail.
+    assert [per[s]["clean_held"] for s in stages[1:]] == [True, True, False, True]
+    v = per["1_bc"]["clean_verdict"]
+    assert (v["rule"], v["n_drop"], v["n_rise"], v["min_states"]) == ("margin", 1, 0, 52)
+    z2 = 1.6448536269514722**2
+    p, n = 1 / 20, 20
+    wilson = (p + z2 / (2 * n) + (z2 * (p * (1 - p) / n + z2 / (4 * n * n))) ** 0.5) / (1 + z2 / n)
+    assert v["upper"] == pytest.approx(wilson)
+    # the old two-sided 5-point rule is kept beside it: it failed dagger's +10 point rise
+    assert [per[s]["clean_within_tol"] for s in stages[1:]] == [True, True, True, False]
+    assert m["ranking"]["not_held"] == ["1_bc"]
+    # headline: clean-conditioned gain on the 18 states both solve clean (hand-computed per-state
+    # AUCs 1, 2/3, 1/6 for R = (1,1,1), (1,1,0), (1,0,0)): dagger (5/3 + 5/2) / 18,
+    # dart (5/3 + 1) / 18, twin (1/3 + 1/2) / 18
+    head = {s: per[s]["headline_gain"]["estimate"] for s in ("1_dagger", "1_dart", "1_dart_twin")}
+    assert head["1_dagger"] == pytest.approx((5 / 3 + 5 / 2) / 18)
+    assert head["1_dart"] == pytest.approx((5 / 3 + 1) / 18)
+    assert head["1_dart_twin"] == pytest.approx((1 / 3 + 1 / 2) / 18)
+    assert m["ranking"]["held"] == ["1_dagger", "1_dart", "1_dart_twin"]
     # gap closed at 0.03: (0.75 - 0.50) / (0.90 - 0.50) = 0.625
     assert per["1_dart"]["gap_closed"] == pytest.approx(0.625)
     assert per["1_bc"]["gap_closed"] == pytest.approx((0.60 - 0.50) / 0.40)
     # every stage's parent is the base: gain vs parent equals gain vs base
+    gains = {s: per[s]["auc_gain_base"] for s in stages[1:]}
     assert per["1_bc"]["auc_gain_prev"] == pytest.approx(gains["1_bc"])
     vs = per["1_dart"]["vs_twin"]
     assert vs["twin"] == "1_dart_twin"
@@ -144,7 +161,15 @@ def test_branches_rank_by_gain_among_clean_held_stages(tmp_path):
     build_report(tmp_path)
     text = md.read_text()
     table = text.split("## Interventions, ranked at a fixed clean rate")[1]
-    assert table.index("| 1 | `1_dart` |") < table.index("| not held | `1_dagger` |")
+    assert table.index("| 1 | `1_dagger` |") < table.index("| 2 | `1_dart` |")
+    assert table.index("| 2 | `1_dart` |") < table.index("| not held | `1_bc` |")
+    assert "yes: R_0 unchanged (bound +0.119; n 20 < 52)" in text
+    assert "yes: R_0 rose" in text
+    assert f"no (bound {wilson:+.3f} > 0.05; 1 fell, 0 rose)" in text
+    # a comparison may set another margin: 0.25 makes bc's bound (0.19) hold
+    info["audit"]["clean_margin"] = 0.25
+    (tmp_path / "run_info.json").write_text(json.dumps(info))
+    assert build_report(tmp_path)["per_stage"]["1_bc"]["clean_held"] is True
 
 
 def test_build_report_from_rows_alone(tmp_path):

@@ -196,6 +196,26 @@ def test_seed_state_gains_pairs_twin_seeds():
         seed_state_gains(_curve("s", full, 0), _curve("t", full, 0))
 
 
+def test_seed_state_gains_clean_only_keeps_per_seed_clean_states():
+    full, half = {0.0: [1], 0.03: [1]}, {0.0: [1], 0.03: [0]}
+    fail = {0.0: [0], 0.03: [1]}
+    base = _curve("a", half) + _curve("b", half) + _curve("c", fail)
+    # seed 0: a full (kept, gain 1 - 0.5), b fails clean (dropped), c: base fails clean (dropped)
+    arm = _curve("a", full, 0) + _curve("b", fail, 0) + _curve("c", full, 0)
+    # seed 1: a half (kept, gain 0), b full (kept, gain 0.5)
+    arm += _curve("a", half, 1) + _curve("b", full, 1) + _curve("c", full, 1)
+    g = seed_state_gains(arm, base, clean_only=True)
+    assert g["train_seeds"].tolist() == [0, 1, 1]
+    assert g["states"].tolist() == ["a", "a", "b"]
+    assert g["gains"] == pytest.approx([0.5, 0.0, 0.5])
+    r = seed_state_bootstrap(g["gains"], g["train_seeds"], g["states"], design="nested")
+    # per seed: 0.5 and (0 + 0.5) / 2 = 0.25; mean 0.375
+    assert r["per_seed"] == pytest.approx({0: 0.5, 1: 0.25})
+    assert r["estimate"] == pytest.approx(0.375)
+    with pytest.raises(ValueError, match="solved clean by both sides in any"):
+        seed_state_gains(_curve("c", full, 0), _curve("c", fail), clean_only=True)
+
+
 def test_paired_state_curves_common_grid_and_states():
     a = _curve("s1", {0.0: [1], 0.03: [1, 0], 0.1: [0]}) + _curve("s0", {0.0: [0], 0.03: [1]})
     b = _curve("s0", {0.0: [1], 0.03: [0]}) + _curve("s1", {0.0: [1], 0.03: [1]})
@@ -272,6 +292,11 @@ def test_rises_hold_and_drops_fail():
     small = clean_drop_upper(*_pairs(29, 0, 1))  # one rise in 30: bound 0.052 > 0.05
     assert not clean_held(small["upper"])
     assert clean_held(small["upper"], drop=small["drop"])  # a rise holds given the estimate
+    tie = clean_drop_upper(*_pairs(40, 0, 0))  # nothing changed on 40 states: bound 0.063
+    assert round(tie["upper"], 4) == round(Z95**2 / (40 + Z95**2), 4) == 0.0634
+    assert not clean_held(tie["upper"]) and clean_held(tie["upper"], drop=tie["drop"])
+    one = clean_drop_upper(*_pairs(39, 1, 0))  # one drop in 40: not shown at 0.05
+    assert not clean_held(one["upper"], drop=one["drop"])
     down = clean_drop_upper(*_pairs(60, 4, 0))  # 4 drops in 64
     assert down["upper"] > 4 / 64 and not clean_held(down["upper"], drop=down["drop"])
     assert clean_drop_upper(*_pairs(0, 3, 0))["upper"] == 1.0  # every state dropped
