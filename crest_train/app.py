@@ -254,6 +254,10 @@ class Runner:
         self.info.setdefault("arms", {})[name] = arm
         if self.cfg.train_seeds > 1:
             self.info.setdefault("train_seeds", {})[name] = train_seed
+        twin = {a.name: a.twin for a in self.cfg.arms if a.twin}.get(arm)
+        if twin:  # an explicitly named initial-state twin (same round, same training seed)
+            suffix = f"_s{train_seed}" if train_seed else ""
+            self.info.setdefault("twins", {})[name] = f"{i}_{twin}{suffix}"
         root = train_seed_root(self.cfg.seed, train_seed)
         out, budgets = {}, {}
         for t, tr in self.tasks.items():

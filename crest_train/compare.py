@@ -52,7 +52,7 @@ def merge_runs(runs: list[Path]) -> tuple[list[dict], dict]:
     info = dict(next((i for i in infos if "0_base" in i.get("stages", [])), infos[0]))
     stages = list(dict.fromkeys(s for i in infos for s in i.get("stages", [])))
     info["stages"] = sorted(stages, key=lambda s: s != "0_base")  # the base first, then in order
-    for key in ("parents", "arms", "budgets", "stage_times_s", "train_seeds"):
+    for key in ("parents", "arms", "budgets", "stage_times_s", "train_seeds", "twins"):
         info[key] = {k: v for i in infos for k, v in i.get(key, {}).items()}
     info["command"] = "; ".join(i.get("command", "") for i in infos)
     info["runs"] = [str(r) for r in runs]

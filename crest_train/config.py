@@ -320,8 +320,15 @@ class AlgoConfig:
     batch_size: int = 256
     lr: float | None = None
     resets: str = "crest"
-    """Where episodes start: ``crest`` (verified mid-task train states) or ``initial_states``
-    (the train demos' own initial states only: the twin that shows what CREST resets add)."""
+    """Where episodes start: ``crest`` (verified mid-task train states), ``initial_states``
+    (the train demos' own initial states only: the twin that shows what CREST resets add) or
+    ``mixed`` (CREST resets with a fraction ``mixed_initial_fraction`` of initial states)."""
+    mixed_initial_fraction: float = 0.5
+    """Under ``resets=mixed``: the fraction of episodes that start from an initial state."""
+    reset_phases: list[float] = field(default_factory=list)
+    """Phase-targeted resets: keep only the verified train states at these phases (e.g.
+    ``[0.75]``: late phases, which the twin's episodes reach with little noise left); empty:
+    every phase of ``audit.phases``."""
     expert: str = "scripted"
     """The labeller: ``scripted`` (the built-in task's scripted expert) or ``corrective`` (the
     demo-tracking corrective expert: servo toward the reset state's own demo, for any demo
@@ -355,6 +362,16 @@ class AlgoConfig:
         )
         _positive(self, "fragility_floor", "algo")
         check(
+            0 <= self.mixed_initial_fraction <= 1,
+            "algo.mixed_initial_fraction",
+            f"is a fraction in [0, 1], got {self.mixed_initial_fraction}",
+        )
+        check(
+            all(0 <= p < 1 for p in self.reset_phases),
+            "algo.reset_phases",
+            f"need 0 <= tau < 1, got {list(self.reset_phases)}",
+        )
+        check(
             self.finetune_steps >= 1,
             "algo.finetune_steps",
             f"must be >= 1, got {self.finetune_steps}",
@@ -378,24 +395,31 @@ def non_negative(obj, name: str, prefix: str = "algo") -> None:
     check(value >= 0, f"{prefix}.{name}", f"must be >= 0, got {value}")
 
 
+RESETS_SUFFIX = {"initial_states": "_twin", "mixed": "_mixed"}
+"""A default arm name's suffix by its ``resets``."""
+
+
 @dataclass
 class ArmConfig:
     """One chain of a comparison: an algorithm and where its episodes start.
 
     ``name`` (the stages' names: ``1_<name>``) defaults to ``algo``, with ``_twin`` added for
-    ``resets: initial_states``. ``overrides`` sets fields of the arm's own algo config (e.g.
-    ``{rl_frames: 3000}`` for ``residual_rl``); the fields every algo shares come from
-    ``algo``, so budgets are shared.
+    ``resets: initial_states`` and ``_mixed`` for ``resets: mixed``. ``overrides`` sets fields
+    of the arm's own algo config (e.g. ``{rl_frames: 3000}`` for ``residual_rl``); the fields
+    every algo shares come from ``algo``, so budgets are shared. ``twin`` names the arm this
+    one is compared with as its initial-state twin (default ``<name>_twin``), so several
+    CREST-reset variants can share one twin.
     """
 
     algo: str = "dart"
     resets: str = "crest"
     name: str = ""
     overrides: dict = field(default_factory=dict)
+    twin: str = ""
 
     def __post_init__(self) -> None:
         if not self.name:
-            self.name = self.algo + ("_twin" if self.resets == "initial_states" else "")
+            self.name = self.algo + RESETS_SUFFIX.get(self.resets, "")
 
 
 @dataclass
@@ -460,6 +484,12 @@ class Config:
         )
         names = [arm.name for arm in self.arms]
         check(len(set(names)) == len(names), "arms", f"repeated arm in {names}")
+        for arm in self.arms:
+            check(
+                not arm.twin or arm.twin in names,
+                "arms.twin",
+                f"arm '{arm.name}' names twin '{arm.twin}', which is not an arm of {names}",
+            )
         self._vision_default()
         check(
             self.policy.type != "expert" or self.audit.executor == "serial",

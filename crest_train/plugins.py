@@ -11,7 +11,15 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from crest_train.config import AlgoConfig, ArmConfig, Config, check, check_name, to_config
+from crest_train.config import (
+    RESETS_SUFFIX,
+    AlgoConfig,
+    ArmConfig,
+    Config,
+    check,
+    check_name,
+    to_config,
+)
 from crest_train.policies.build import trainable
 
 
@@ -211,6 +219,5 @@ def arm_algo(shared: AlgoConfig, arm: ArmConfig) -> AlgoConfig:
 def arm_algos(cfg: Config) -> dict[str, AlgoConfig]:
     """The run's chains: arm name -> its algo config; without ``arms``, one chain of ``algo``."""
     if not cfg.arms:
-        twin = "_twin" if cfg.algo.resets == "initial_states" else ""
-        return {cfg.algo.name + twin: cfg.algo}
+        return {cfg.algo.name + RESETS_SUFFIX.get(cfg.algo.resets, ""): cfg.algo}
     return {arm.name: arm_algo(cfg.algo, arm) for arm in cfg.arms}

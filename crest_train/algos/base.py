@@ -170,11 +170,13 @@ def stage_context(
     """
     from crest_train.datasets.generate import bc_arrays
     from crest_train.states.labellers import LABELLERS
-    from crest_train.states.verified import RESET_STATES
+    from crest_train.states.verified import RESET_STATES, at_phases
 
     ctx = StageContext(
         policy=policy,
-        resets=RESET_STATES.get(algo.resets)(run.resets, run.train_demos),
+        resets=RESET_STATES.get(algo.resets)(
+            at_phases(run.resets, algo.reset_phases), run.train_demos, algo
+        ),
         make_env=run.make_env,
         expert=LABELLERS.get(algo.expert)(run.task, run.train_demos),
         demo_data=bc_arrays(run.train_demos, demo_keys(policy)),

@@ -328,8 +328,12 @@ def per_task_stages(rows: Sequence[dict], stages: Sequence[str], upper: float) -
     return dict(out)
 
 
-def _twins_and_gaps(per: dict, crest: dict, stages: Sequence[str], upper: float) -> None:
-    """Add ``gap_closed`` and, where ``<stage>_twin`` exists, ``vs_twin`` (in place).
+def _twins_and_gaps(
+    per: dict, crest: dict, stages: Sequence[str], upper: float, twins: dict | None = None
+) -> None:
+    """Add ``gap_closed`` and, where its twin exists, ``vs_twin`` (in place).
+
+    A stage's twin is ``twins[stage]`` (an arm's explicit ``twin``), else ``<stage>_twin``.
 
     ``gap_closed`` = (R_upper(stage) - R_upper(base)) / (R_0(base) - R_upper(base)): the share
     of the base policy's clean-to-perturbed gap that the stage closes (None when the base has
@@ -344,7 +348,7 @@ def _twins_and_gaps(per: dict, crest: dict, stages: Sequence[str], upper: float)
         r = per[s].get("r_sigma", {})
         if gap and gap > 0 and key in r:
             per[s]["gap_closed"] = (r[key]["rate"] - b[key]["rate"]) / gap
-        twin = f"{s}{TWIN}"
+        twin = (twins or {}).get(s, f"{s}{TWIN}")
         if twin in per and crest.get(twin) and crest.get(s):
             per[s]["vs_twin"] = auc_gain_ci(crest[twin], crest[s], upper)
             per[s]["vs_twin"]["twin"] = twin
@@ -423,6 +427,7 @@ def run_metrics(
     per_task_validity: dict | None = None,
     clean_margin: float = AuditConfig.clean_margin,
     train_seeds: dict[str, int] | None = None,
+    twins: dict[str, str] | None = None,
 ) -> dict:
     """Metrics for every stage in order, with AUC gains and the fixed-clean-rate rule.
 
@@ -472,7 +477,7 @@ def run_metrics(
         if prev is not None and "auc" in m and "auc" in prev:
             m["auc_gain_prev"] = m["auc"] - prev["auc"]
             m["parent"] = parent
-    _twins_and_gaps(per, crest, stages, auc_upper)
+    _twins_and_gaps(per, crest, stages, auc_upper, twins)
     out = {
         "stages": list(stages),
         "per_stage": per,
@@ -482,7 +487,7 @@ def run_metrics(
     }
     out["ranking"] = rank_by_gain(per, stages)
     if train_seeds:
-        out["arms"] = arm_seed_metrics(crest, per, stages, train_seeds, auc_upper, n_boot)
+        out["arms"] = arm_seed_metrics(crest, per, stages, train_seeds, auc_upper, n_boot, twins)
         out["arm_ranking"] = rank_arms(out["arms"])
     both = [
         s

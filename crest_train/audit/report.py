@@ -932,6 +932,7 @@ def build_report(run_dir: str | Path) -> dict:
         per_task_validity=per_task_validity(info),
         clean_margin=audit_value(run_dir, info, "clean_margin"),
         train_seeds=info.get("train_seeds"),
+        twins=info.get("twins"),
     )
     metrics["wall_time_s"] = info.get("wall_time_s")
     for s, b in info.get("budgets", {}).items():  # env steps / labels / grad steps per stage

@@ -131,6 +131,7 @@ def arm_seed_metrics(
     train_seeds: dict[str, int],
     upper: float,
     n_boot: int = 10_000,
+    twins: dict[str, str] | None = None,
 ) -> dict:
     """Per chain with training seeds: gains over the base and the twin, gap closed, clean rate.
 
@@ -141,6 +142,7 @@ def arm_seed_metrics(
         train_seeds: stage -> training seed.
         upper: AUC range [0, upper], in sigma's unit.
         n_boot: bootstrap draws.
+        twins: stage -> its explicitly named twin stage (default ``<stage>_twin``).
 
     Returns:
         Chain key -> ``stages`` (seed order), ``n_seeds``, ``gain_base`` and
@@ -163,7 +165,7 @@ def arm_seed_metrics(
         m["gap_closed"] = {"mean": float(np.mean(ok)) if ok else None, "per_seed": gaps}
         held = [bool((per[s].get("clean_verdict") or {}).get("held")) for s in names]
         m["clean"] = {"held": all(held), "held_seeds": sum(held), "n_seeds": len(held)}
-        twin = key + TWIN
+        twin = (twins or {}).get(key, key + TWIN)
         if twin in chains:
             trows = _tagged(crest, chains[twin])
             m["twin"] = twin

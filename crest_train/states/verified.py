@@ -88,17 +88,18 @@ def official_starts(env, n: int, seed0: int):
 
 
 RESET_STATES: Registry = Registry("reset states")
-"""Where a stage's episodes start: name -> ``fn(train_verified, train_demos) -> [Candidate]``."""
+"""Where a stage's episodes start: name -> ``fn(train_verified, train_demos, algo=None) ->
+[Candidate]`` (``algo``: the stage's algo config, for a source's own settings)."""
 
 
 @RESET_STATES.register("crest")
-def crest_resets(train_verified: list[Candidate], train_demos) -> list[Candidate]:
+def crest_resets(train_verified: list[Candidate], train_demos, algo=None) -> list[Candidate]:
     """The verified mid-task states of the train split (CREST resets)."""
     return list(train_verified)
 
 
 @RESET_STATES.register("initial_states")
-def demo_starts(train_verified: list[Candidate], train_demos) -> list[Candidate]:
+def demo_starts(train_verified: list[Candidate], train_demos, algo=None) -> list[Candidate]:
     """The train demos' own initial states (the twin that shows what CREST resets add)."""
     return [
         Candidate(
@@ -112,3 +113,51 @@ def demo_starts(train_verified: list[Candidate], train_demos) -> list[Candidate]
         )
         for d in train_demos
     ]
+
+
+@RESET_STATES.register("mixed")
+def mixed_resets(train_verified: list[Candidate], train_demos, algo=None) -> list[Candidate]:
+    """CREST resets interleaved with the demos' initial states, ``algo.mixed_initial_fraction``.
+
+    Every verified state appears once, in order; initial states fill a fraction f of the
+    list, spread evenly (position i is an initial state when floor((i + 1) f) > floor(i f)),
+    cycling through the demos. Episodes cycle through the list, so f of them start from an
+    initial state. f = 0 is ``crest``; f = 1 is ``initial_states``.
+    """
+    f = 0.5 if algo is None else float(algo.mixed_initial_fraction)
+    crest, starts = list(train_verified), demo_starts(train_verified, train_demos)
+    if f <= 0 or not starts:
+        return crest
+    if f >= 1 or not crest:
+        return starts
+    total = int(np.ceil(len(crest) / (1 - f) - 1e-9))
+    out, c, k = [], iter(crest), 0
+    for i in range(total):
+        if np.floor((i + 1) * f + 1e-9) > np.floor(i * f + 1e-9):
+            out.append(starts[k % len(starts)])
+            k += 1
+        else:
+            nxt = next(c, None)
+            if nxt is not None:
+                out.append(nxt)
+    out += list(c)
+    return out
+
+
+def at_phases(resets: list[Candidate], phases) -> list[Candidate]:
+    """The reset states at the given phases (empty ``phases``: all): phase-targeted resets.
+
+    Raises:
+        InputError: no reset state is at any of ``phases`` (names ``algo.reset_phases``).
+    """
+    if not phases:
+        return list(resets)
+    want = {round(float(p), 6) for p in phases}
+    kept = [c for c in resets if round(float(c.phase), 6) in want]
+    if not kept:
+        have = sorted({float(c.phase) for c in resets})
+        raise InputError(
+            f"algo.reset_phases={list(phases)}: no verified train state at those phases "
+            f"(the train states are at {have}: audit.phases)"
+        )
+    return kept

@@ -97,3 +97,14 @@ def test_one_seed_runs_have_no_arm_section(tmp_path):
     m = build_report(tmp_path)
     assert "arms" not in m
     assert "## Arms over training seeds" not in (tmp_path / "report.md").read_text()
+
+
+def test_an_explicit_twin_is_compared():
+    rows = _rows("0_base", [1, 1, 1, 0], [0, 0, 1, 0])
+    rows += _rows("1_dart_mixed", [1, 1, 1, 1], [1, 0, 1, 0])  # AUCs 1 .5 1 .5
+    rows += _rows("1_dart_twin", [1, 1, 1, 0], [1, 0, 1, 0])  # AUCs 1 .5 1 0
+    stages = ["0_base", "1_dart_mixed", "1_dart_twin"]
+    m = run_metrics(rows, stages, n_boot=200, twins={"1_dart_mixed": "1_dart_twin"})
+    vs = m["per_stage"]["1_dart_mixed"]["vs_twin"]
+    assert vs["twin"] == "1_dart_twin" and vs["estimate"] == pytest.approx(0.5 / 4)
+    assert "vs_twin" not in run_metrics(rows, stages, n_boot=200)["per_stage"]["1_dart_mixed"]
