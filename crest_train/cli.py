@@ -36,17 +36,26 @@ def run_from_hydra(cfg: DictConfig, command: str) -> float | None:
     from crest_train.errors import InputError
     from crest_train.logging_wandb import start_wandb
 
-    wb = start_wandb(obj, run_dir)
+    wb = start_wandb(obj, run_dir, *_wandb_place(run_dir))
     try:
         metrics = Runner(obj, run_dir, command).run()
     except InputError as exc:
         print(f"crest_train: {str(exc).splitlines()[0]}", file=sys.stderr)
         raise SystemExit(2) from None
     if wb is not None:
-        for i, s in enumerate(metrics["stages"]):
-            m = metrics["per_stage"][s]
-            wb.log({"stage": i, "auc": m.get("auc"), "r0": m["r_sigma"]["0"]["rate"]}, step=i)
-        wb.finish()
+        wb.log_run()
     last = metrics["per_stage"][metrics["stages"][-1]]
     print(f"report: {run_dir / 'report.md'}")
     return last.get("auc")
+
+
+def _wandb_place(run_dir: Path) -> tuple[Path, int | None, list[str]]:
+    """What names this job's wandb group: (run or sweep dir, multirun job number, overrides)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hc = HydraConfig.get()
+    overrides = list(hc.overrides.task)
+    if hc.mode == RunMode.MULTIRUN:
+        return Path(hc.sweep.dir), hc.job.num, overrides
+    return run_dir, None, overrides

@@ -23,6 +23,7 @@ TINY = [
     "policy.bc_steps=50",
     "algo.n_episodes=3",
     "algo.finetune_steps=20",
+    "wandb.mode=disabled",
     "progress=false",
 ]
 

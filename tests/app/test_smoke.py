@@ -4,22 +4,21 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+from tests.wandb_offline import check_run_logged
 
 
 @pytest.mark.slow
 def test_smoke_experiment(tmp_path):
     run_dir = tmp_path / "run"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
-    cmd = [
-        sys.executable,
-        "-m",
-        "crest_train",
-        "+experiment=smoke",
-        f"hydra.run.dir={run_dir}",
-        "progress=false",
-    ]
+    # the console command a fresh install puts beside the interpreter (`crest-train`); wandb
+    # logs offline by default (smoke.yaml leaves wandb.mode alone)
+    crest_train = str(Path(sys.executable).with_name("crest-train"))
+    cmd = [crest_train, "+experiment=smoke", f"hydra.run.dir={run_dir}", "progress=false"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("report.md", "metrics.json", "rows.jsonl", "r_sigma.png", "demos.hdf5"):
@@ -43,6 +42,10 @@ def test_smoke_experiment(tmp_path):
         assert (run_dir / name).read_text() == text, name
     for name in ("stages.png", "per_task_auc.png"):
         assert (run_dir / name).stat().st_size > 1000, name
+    # wandb (offline): the curves, tables, config and artifacts, read back from its run files.
+    logged = check_run_logged(run_dir)
+    assert sorted(logged) == ["smoke/base", "smoke/dart"]
+    assert {r.job_type for r in logged.values()} == {"base", "dart"}
     # Rerunning in the same directory resumes: no rollout is redone or duplicated.
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -17,5 +17,3 @@ audit:
 algo:
   n_episodes: 6
   finetune_steps: 100
-wandb:
-  mode: disabled
