@@ -4,12 +4,14 @@
 # among the stages that hold the clean rate. Budgets are shared: every expert-labelling arm
 # spends algo.label_budget labels per task (bc, dart, dagger), filtered_bc keeps at most that
 # many of the policy's own frames, residual_rl collects its rl_frames env steps per task;
-# every BC-type arm fine-tunes algo.finetune_steps gradient steps.
+# every BC-type arm fine-tunes algo.finetune_steps gradient steps. With train_seeds: 3 every arm
+# is trained three times; the report's 'Arms over training seeds' gives the seed-level gains.
 defaults:
   - override /task: suite_default
   - override /audit: thin
 name: compare_interventions
 stages: 1
+train_seeds: 3  # each arm trained from the same base once per seed (issue 18)
 arms:
   - {algo: bc}
   - {algo: dart}
