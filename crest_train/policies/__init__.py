@@ -7,6 +7,7 @@ policy is built.
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from crest_train.policies.base import ObservationBatch, Policy
@@ -68,6 +69,16 @@ policy '<name>'; known: ...")``.
 """
 
 
+def check_checkpoint(path: str | Path, *, trust_processor_code: bool = False) -> None:
+    """Raise a one-line ``CheckpointError`` if ``path`` is not a complete checkpoint dir.
+
+    Cheap (no torch or LeRobot import): ``checkpoint.check_checkpoint``, for config time.
+    """
+    from crest_train.policies.checkpoint import check_checkpoint as check
+
+    check(path, trust_processor_code=trust_processor_code)
+
+
 def require_packages(policy_type: str) -> None:
     """Raise a one-line ImportError naming the install command if ``policy_type`` lacks one.
 
@@ -127,21 +138,39 @@ def _remote(**kwargs: Any) -> Policy:
     return RemotePolicy(**kwargs)
 
 
-def load_policy(path: str, device: str | None = None) -> Policy:
+def load_policy(
+    path: str | Path, device: str | None = None, *, trust_processor_code: bool = False
+) -> Policy:
     """A saved policy: ``ResidualPolicy`` if ``path/residual.json`` exists, else ``LeRobotPolicy``.
 
     A ``LeRobotPolicy`` directory may be ours or LeRobot's; a residual's base is loaded by this
-    same function.
-    """
-    from pathlib import Path
+    same function. The directory is checked before it is read (``checkpoint.check_checkpoint``).
 
+    Args:
+        path: the checkpoint directory.
+        device: torch device (None: the checkpoint's).
+        trust_processor_code: allow processor steps named by a ``"class"`` import path (code
+            the checkpoint names runs); off by default, when such a checkpoint is refused.
+
+    Raises:
+        CheckpointError: incomplete or corrupt (one line naming the file).
+        UntrustedCodeError: a processor step names code to import and trust was not given.
+    """
+    from functools import partial
+
+    from crest_train.policies.checkpoint import check_checkpoint
+
+    check_checkpoint(path, trust_processor_code=trust_processor_code)
     if (Path(path) / "residual.json").exists():
         from crest_train.policies.residual import ResidualPolicy
 
-        return ResidualPolicy.load(path, device=device, load_base=load_policy)
+        base = partial(load_policy, trust_processor_code=trust_processor_code)
+        return ResidualPolicy.load(path, device=device, load_base=base)
     from crest_train.policies.lerobot_policy import LeRobotPolicy
 
-    return LeRobotPolicy.from_pretrained(path, device=device)
+    return LeRobotPolicy.from_pretrained(
+        path, device=device, trust_processor_code=trust_processor_code
+    )
 
 
 __all__ = [
@@ -154,6 +183,7 @@ __all__ = [
     "SMALL_DIFFUSION",
     "TRAINABLE",
     "ZeroPolicy",
+    "check_checkpoint",
     "load_policy",
     "require_packages",
 ]

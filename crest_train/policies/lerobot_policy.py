@@ -48,6 +48,20 @@ def register_crest_types() -> None:
     import crest_train.policies.crest_mlp  # noqa: F401
 
 
+def registered_steps() -> dict[str, type]:
+    """LeRobot's registered processor steps (its own, every policy's, ours): name -> class.
+
+    The allow-list of processor step names a checkpoint may use (``checkpoint.check_checkpoint``'s
+    ``registry``). Imports ``lerobot.policies.factory`` (which imports every policy's processor
+    module, so all of LeRobot's step names are registered) and our policy types.
+    """
+    import lerobot.policies.factory  # noqa: F401  (registers every LeRobot processor step)
+    from lerobot.processor.pipeline import ProcessorStepRegistry
+
+    register_crest_types()
+    return dict(ProcessorStepRegistry._registry)
+
+
 def _is_stats(obj: dict) -> bool:
     return all(isinstance(v, dict) for v in obj.values())
 
@@ -192,12 +206,34 @@ class LeRobotPolicy:
         return cls(model, pre, post)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device: str | None = None) -> LeRobotPolicy:
-        """Load a directory written by ``save`` (or by LeRobot's own training script)."""
+    def from_pretrained(
+        cls, path: str | Path, device: str | None = None, *, trust_processor_code: bool = False
+    ) -> LeRobotPolicy:
+        """Load a directory written by ``save`` (or by LeRobot's own training script).
+
+        The directory is checked first (``checkpoint.check_checkpoint``: files present, headers
+        sound, every processor step a registered one) before LeRobot reads any of it.
+
+        Args:
+            path: the checkpoint directory (local; a Hub id is not loaded).
+            device: torch device of model and processors (None: the checkpoint's).
+            trust_processor_code: let the processor files name steps by ``"class"`` import
+                path, which LeRobot imports and calls with the file's arguments: code from the
+                checkpoint runs. Off by default.
+
+        Raises:
+            CheckpointError: incomplete or corrupt directory (one line naming the file).
+            UntrustedCodeError: a processor step names code to import and trust was not given.
+        """
+        from crest_train.policies.checkpoint import check_checkpoint
+
+        check_checkpoint(path, trust_processor_code=trust_processor_code)  # before LeRobot
         from lerobot.configs import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-        register_crest_types()
+        check_checkpoint(
+            path, trust_processor_code=trust_processor_code, registry=registered_steps()
+        )
         cfg = PreTrainedConfig.from_pretrained(path)
         overrides = {}
         if device is not None:
@@ -209,12 +245,25 @@ class LeRobotPolicy:
         )
         return cls(model, pre, post)
 
-    def save(self, path: str | Path) -> Path:
-        """Write config.json, model.safetensors and both processors' files into ``path``."""
+    def save(self, path: str | Path, extra_files: dict[str, str | bytes] | None = None) -> Path:
+        """Write config.json, model.safetensors and both processors' files into ``path``.
+
+        Atomic (``checkpoint.atomic_dir``): written into a temporary sibling and renamed into
+        place, replacing any old ``path``; a killed save leaves no partial ``path``.
+
+        Args:
+            path: the checkpoint directory.
+            extra_files: file name -> text or bytes written into the directory before the
+                rename (e.g. ``render.json``), so they are part of the same atomic write.
+        """
+        from crest_train.policies.checkpoint import atomic_dir, write_files
+
         path = Path(path)
-        self.model.save_pretrained(path)
-        self.preprocessor.save_pretrained(path)
-        self.postprocessor.save_pretrained(path)
+        with atomic_dir(path) as tmp:
+            self.model.save_pretrained(tmp)
+            self.preprocessor.save_pretrained(tmp)
+            self.postprocessor.save_pretrained(tmp)
+            write_files(tmp, extra_files)
         return path
 
     def set_stats(self, stats: dict[str, dict[str, Any]]) -> None:

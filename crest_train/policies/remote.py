@@ -3,7 +3,8 @@
 Wire protocol (OpenVLA-OFT ``vla-scripts/deploy.py``): ``POST {url}/act`` with a JSON body in
 which numpy arrays are encoded by ``json_numpy`` (``{"__numpy__": base64, "dtype", "shape"}``);
 the answer is a JSON (json_numpy) action chunk, a list of K arrays (A,) or one (K, A) array, or
-the JSON string ``"error"`` when the server's inference raised.
+the JSON string ``"error"`` when the server's inference raised (our server also sends the
+one-line reason in an ``X-Crest-Error`` header, which ``RemotePolicyError`` then quotes).
 
 Two conventions share the HTTP, retry and chunk-queue code (``RemotePolicy``):
 
@@ -276,7 +277,9 @@ class ActClient:
                 f"server at {self.url} sent a body that is not JSON for {route}: {exc}"
             ) from None
         if isinstance(out, str) and out == "error":
-            raise RemotePolicyError(f"server at {self.url} answered 'error' for {route}")
+            reason = reply.headers.get("x-crest-error")  # our server's one-line reason
+            said = f": {_one_line(reason)}" if reason else ""
+            raise RemotePolicyError(f"server at {self.url} answered 'error' for {route}{said}")
         return out
 
     def get(self, route: str) -> Any:

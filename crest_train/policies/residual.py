@@ -159,16 +159,23 @@ class ResidualPolicy:
             "scale": self.scale,
         }
 
-    def save(self, path: str | Path) -> Path:
-        """Write ``path/base`` (the base's checkpoint), the residual's weights and marker."""
+    def save(self, path: str | Path, extra_files: dict[str, str | bytes] | None = None) -> Path:
+        """Write ``path/base`` (the base's checkpoint), the residual's weights and marker.
+
+        Atomic (``checkpoint.atomic_dir``): a killed save leaves no partial ``path``;
+        ``extra_files`` (name -> text or bytes) are written inside the same atomic write.
+        """
         from safetensors.torch import save_file
 
+        from crest_train.policies.checkpoint import atomic_dir, write_files
+
         path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        self.base.save(path / "base")
-        state = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
-        save_file(state, str(path / WEIGHTS))
-        (path / MARKER).write_text(json.dumps(self.marker(), indent=2))
+        with atomic_dir(path) as tmp:
+            self.base.save(tmp / "base")
+            state = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
+            save_file(state, str(tmp / WEIGHTS))
+            (tmp / MARKER).write_text(json.dumps(self.marker(), indent=2))
+            write_files(tmp, extra_files)
         return path
 
     @classmethod

@@ -1,7 +1,12 @@
 """Serve any crest_train policy on the OpenVLA-OFT ``/act`` protocol (FastAPI + uvicorn).
 
 ``python -m crest_train.policies.serve --policy <checkpoint dir | registry name>
-[--convention raw|libero] [--host 127.0.0.1] [--port 8777] [--token T] [--max-body-bytes N]``
+[--convention raw|libero] [--host 127.0.0.1] [--port 8777] [--token T] [--max-body-bytes N]
+[--trust-processor-code]``
+
+A checkpoint is checked before it is read (``policies.checkpoint``): a processor file naming a
+step by ``"class"`` import path (code LeRobot would import and run) stops the server at start
+(exit 2, one line naming the file and the class) unless ``--trust-processor-code`` is given.
 
 Routes:
 
@@ -24,12 +29,20 @@ Routes:
     +1 close) mapped to (1 - g) / 2 in [0, 1] (0 = close), float64 (K, A): the exact inverse
     of the client's ``process_action`` when it does not binarise.
 
-  A body lacking an input feature of the served policy (a LeRobot policy's
-  ``input_features``) is answered 400 with a one-line error naming the feature. As in
-  OpenVLA-OFT's ``deploy.py``, a body ``{"encoded": "<json_numpy string>"}`` is accepted and
-  then answered double-encoded (a JSON string holding the json_numpy text), and an exception
-  raised by the policy is answered with the JSON string ``"error"`` (HTTP 200; the traceback
-  is logged).
+  Observation checks (both conventions), each a 400 whose one-line ``error`` starts with the
+  body key: every ``observation.*`` array and OFT's ``state`` must be real numbers (int or
+  float; not bool, complex, strings or objects), finite (no NaN / inf, nor beyond float32's
+  range, as they are fed in float32), and, where the served policy declares its
+  ``input_features`` (a LeRobot policy), of the feature's shape (``observation.state:
+  expected finite float array of shape (9,), got complex128``); images
+  (``observation.images.*``, ``full_image``, ``wrist_image``) must be (H, W, 3) uint8, of the
+  feature's (3, H, W) size where declared. A body lacking an input feature of the served
+  policy is answered 400 with a one-line error naming the feature. As in OpenVLA-OFT's
+  ``deploy.py``, a body ``{"encoded": "<json_numpy string>"}`` is accepted and then answered
+  double-encoded (a JSON string holding the json_numpy text), and an exception raised by the
+  policy is answered with the JSON string ``"error"`` (HTTP 200, kept for OFT clients); its
+  one-line reason (``<ExceptionType>: <message>``) is logged at ERROR level (the traceback at
+  DEBUG) and sent in the ``X-Crest-Error`` response header.
 * ``GET /health``: ``{"status": "ok", "policy_id": ..., "chunk": K, "sessions": n,
   "convention": ...}``.
 
@@ -41,10 +54,10 @@ like OpenVLA-OFT's server. The chunk of a request is what in-process ``act`` wou
 this and the next K - 1 steps; for policies with ``n_obs_steps > 1`` the server's history holds
 only the observations of query steps (the client sends none in between).
 
-Errors: malformed bodies and bodies lacking a feature the policy reads -> 400, body beyond
-``--max-body-bytes`` -> 413, missing or wrong ``Authorization: Bearer <token>`` (when a token
-is set) -> 401; each a one-line JSON ``{"error": ...}``. Binding to anything but a loopback
-address requires a token.
+Errors: malformed bodies, bad observation values (above) and bodies lacking a feature the
+policy reads -> 400, body beyond ``--max-body-bytes`` -> 413, missing or wrong
+``Authorization: Bearer <token>`` (when a token is set) -> 401; each a one-line JSON
+``{"error": ...}``. Binding to anything but a loopback address requires a token.
 """
 
 from __future__ import annotations
@@ -67,6 +80,7 @@ from typing import Any
 
 import numpy as np
 
+from crest_train.errors import InputError
 from crest_train.policies.remote import (
     AGENTVIEW_KEY,
     CONVENTIONS,
@@ -89,6 +103,10 @@ NOT_SERVABLE = {
     "openvla_oft_remote": "it is a client of another server",
 }
 OBS_PREFIX = "observation."
+IMAGE_PREFIX = "observation.images."
+ERROR_HEADER = "X-Crest-Error"
+"""Header of an ``"error"`` answer: the one-line reason the policy raised."""
+MAX_HEADER_CHARS = 1000
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +121,32 @@ class BadRequest(ValueError):
 
 class MissingFeature(BadRequest):
     """A well-formed body lacking an input feature of the served policy (answered 400)."""
+
+
+class BadObservation(BadRequest):
+    """An observation value of the wrong kind, shape or dtype, or not finite (answered 400).
+
+    Its message starts with the body key: ``observation.state: expected ...``.
+    """
+
+
+@dataclass(frozen=True)
+class ObsSpec:
+    """What one observation must be in a body (one env, no batch axis).
+
+    Attributes:
+        image: (H, W, 3) uint8 (else real numbers, fed as float32).
+        shape: the shape it must have (images (H, W, 3)); None: any.
+    """
+
+    image: bool
+    shape: tuple[int, ...] | None = None
+
+    def expected(self) -> str:
+        """``finite float array of shape (9,)`` / ``uint8 image of shape (H, W, 3)``."""
+        if self.image:
+            return f"uint8 image of shape {self.shape or '(H, W, 3)'}"
+        return "finite float array" + (f" of shape {self.shape}" if self.shape is not None else "")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,6 +204,28 @@ def input_features(policy: Any) -> tuple[str, ...] | None:
     return None if features is None else tuple(features)
 
 
+def observation_specs(policy: Any) -> dict[str, ObsSpec]:
+    """Body key -> ``ObsSpec`` of the features ``policy`` declares (empty: none declared).
+
+    A LeRobot ``PolicyFeature`` (or ``{"type", "shape"}`` dict) of type ``VISUAL`` (or any
+    ``observation.images.*`` key) is an image whose (3, H, W) shape is sent (H, W, 3); any
+    other feature must have its shape. A feature without a shape checks kind only.
+    """
+    features = getattr(getattr(policy, "config", None), "input_features", None) or {}
+    specs = {}
+    for key, feature in features.items():
+        get = feature.get if isinstance(feature, dict) else lambda a, f=feature: getattr(f, a, None)
+        kind = get("type")
+        kind = getattr(kind, "name", kind)
+        shape = get("shape")
+        shape = None if shape is None else tuple(int(d) for d in shape)
+        image = kind == "VISUAL" or key.startswith(IMAGE_PREFIX)
+        if image and shape is not None:
+            shape = (shape[1], shape[2], 3) if len(shape) == 3 and shape[0] == 3 else None
+        specs[key] = ObsSpec(image, shape)
+    return specs
+
+
 class PolicyService:
     """Sessions and inference behind ``/act``: one policy state per client env.
 
@@ -182,6 +248,7 @@ class PolicyService:
         self.policy_id = str(template.policy_id)
         self.chunk = int(getattr(template, "n_action_steps", 1) or 1)
         self.features = input_features(template)
+        self.specs = observation_specs(template)
         self.convention = convention
         self.max_sessions = max_sessions
         self._sessions: OrderedDict[str, Any] = OrderedDict()
@@ -198,12 +265,13 @@ class PolicyService:
 
         Raises:
             BadRequest: the body does not follow the protocol.
+            BadObservation: an observation of the wrong kind, shape or dtype, or not finite.
             MissingFeature: the observation lacks an input feature of the policy.
         """
         if self.convention == "libero":
-            obs, session, reset = parse_libero_body(body, self.features)
+            obs, session, reset = parse_libero_body(body, self.features, self.specs)
         else:
-            obs, session, reset = parse_body(body)
+            obs, session, reset = parse_body(body, self.specs)
         for key in self.features or ():
             if key not in obs:
                 hint = (
@@ -255,40 +323,119 @@ class PolicyService:
         return policy
 
 
-def parse_body(body: Any) -> tuple[dict[str, np.ndarray], str | None, bool]:
+def parse_body(
+    body: Any, specs: dict[str, ObsSpec] | None = None
+) -> tuple[dict[str, np.ndarray], str | None, bool]:
     """``(obs, session, reset)`` of a decoded ``/act`` body.
 
-    ``obs`` maps each ``observation.*`` key to a (1, ...) array: uint8 kept (images), any other
-    numeric dtype as float32.
+    ``obs`` maps each ``observation.*`` key to a (1, ...) array: images uint8, everything else
+    float32 (``check_observation``).
+
+    Args:
+        body: the decoded body.
+        specs: body key -> ``ObsSpec`` of the served policy (``observation_specs``).
 
     Raises:
-        BadRequest: not an object, no ``observation.*`` arrays, non-numeric values, or wrongly
-            typed ``instruction`` / ``session`` / ``reset``.
+        BadRequest: not an object, no ``observation.*`` arrays, or wrongly typed
+            ``instruction`` / ``session`` / ``reset``.
+        BadObservation: an observation of the wrong kind, shape or dtype, or not finite.
     """
     if not isinstance(body, dict):
         raise BadRequest(f"body must be a JSON object, got {type(body).__name__}")
-    obs = _observation_arrays(body)
+    obs = _observation_arrays(body, specs)
     if not obs:
         raise BadRequest(f"body has no {OBS_PREFIX}* arrays (keys: {sorted(body)[:8]})")
     return (obs, *_session_fields(body))
 
 
-def _observation_arrays(body: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Each ``observation.*`` value of ``body`` as a (1, ...) array (uint8 kept, else float32)."""
+def _observation_arrays(
+    body: dict[str, Any], specs: dict[str, ObsSpec] | None = None
+) -> dict[str, np.ndarray]:
+    """Each ``observation.*`` value of ``body``, checked, as a (1, ...) array."""
+    specs = specs or {}
     obs = {}
     for key, value in body.items():
-        if not key.startswith(OBS_PREFIX):
-            continue
-        try:
-            arr = np.asarray(value)
-        except (TypeError, ValueError):
-            raise BadRequest(f"{key} is not an array") from None
-        if arr.dtype != np.uint8:
-            if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-                raise BadRequest(f"{key} must be numeric, got dtype {arr.dtype}")
-            arr = arr.astype(np.float32)
-        obs[key] = arr[None]
+        if key.startswith(OBS_PREFIX):
+            spec = specs.get(key) or ObsSpec(image=key.startswith(IMAGE_PREFIX))
+            obs[key] = check_observation(key, value, spec)[None]
     return obs
+
+
+def check_observation(key: str, value: Any, spec: ObsSpec, dtype: type = np.float32) -> np.ndarray:
+    """One env's observation ``value`` checked against ``spec``: uint8 image or real array.
+
+    Args:
+        key: the body key (named in the error).
+        value: a json_numpy-decoded array, or a (nested) JSON list of numbers.
+        spec: what it must be.
+        dtype: the float dtype a non-image is returned in (it must be finite in float32,
+            the dtype policies read, either way).
+
+    Returns:
+        The (H, W, 3) uint8 image, or the ``dtype`` array (no batch axis).
+
+    Raises:
+        BadObservation: one line starting with ``key``, e.g. ``observation.state: expected
+            finite float array of shape (9,), got complex128``.
+    """
+    arr = _as_array(key, value, spec)
+    if spec.image:
+        if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[-1] != 3:
+            raise BadObservation(
+                f"{key}: expected {spec.expected()}, got {arr.dtype} of shape {arr.shape}"
+            )
+        if spec.shape is not None and arr.shape != spec.shape:
+            raise BadObservation(f"{key}: expected {spec.expected()}, got shape {arr.shape}")
+        return arr
+    if arr.dtype.kind not in "iuf":
+        raise BadObservation(f"{key}: expected {spec.expected()}, got {arr.dtype}")
+    if spec.shape is not None and arr.shape != spec.shape:
+        raise BadObservation(f"{key}: expected {spec.expected()}, got shape {arr.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = np.isfinite(arr.astype(np.float32))
+    if not finite.all():
+        raw = arr.astype(np.float64)
+        nan, inf = int(np.isnan(raw).sum()), int(np.isinf(raw).sum())
+        big = int((~finite).sum()) - nan - inf
+        parts = [f"{n} {what}" for n, what in ((nan, "NaN"), (inf, "inf")) if n]
+        parts += [f"{big} beyond float32's range"] if big else []
+        first = int(np.flatnonzero(~finite.reshape(-1))[0])
+        raise BadObservation(
+            f"{key}: expected {spec.expected()}, got {' and '.join(parts)} (first at flat "
+            f"index {first})"
+        )
+    return arr.astype(dtype)
+
+
+def _as_array(key: str, value: Any, spec: ObsSpec) -> np.ndarray:
+    """``value`` as an ndarray; a JSON list must hold only (nested lists of) int / float."""
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, list):
+        bad = _non_number(value)
+        if bad is not None:
+            raise BadObservation(
+                f"{key}: expected {spec.expected()}, got a list holding {type(bad).__name__}"
+            )
+        try:
+            return np.asarray(value)
+        except ValueError:  # ragged
+            raise BadObservation(f"{key}: expected {spec.expected()}, got a ragged list") from None
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return np.asarray(value)
+    raise BadObservation(f"{key}: expected {spec.expected()}, got {type(value).__name__}")
+
+
+def _non_number(items: list) -> Any:
+    """The first element (depth first) that is neither an int / float nor a list, else None."""
+    stack = [items]
+    while stack:
+        for item in stack.pop():
+            if isinstance(item, list):
+                stack.append(item)
+            elif isinstance(item, bool) or not isinstance(item, int | float):
+                return item
+    return None
 
 
 def _session_fields(body: dict[str, Any]) -> tuple[str | None, bool]:
@@ -308,7 +455,9 @@ LIBERO_IMAGES = (("full_image", AGENTVIEW_KEY), ("wrist_image", WRIST_KEY))
 
 
 def parse_libero_body(
-    body: Any, features: tuple[str, ...] | None = None
+    body: Any,
+    features: tuple[str, ...] | None = None,
+    specs: dict[str, ObsSpec] | None = None,
 ) -> tuple[dict[str, np.ndarray], str | None, bool]:
     """``(obs, session, reset)`` of a decoded OpenVLA-OFT LIBERO body.
 
@@ -316,38 +465,64 @@ def parse_libero_body(
     ``wrist_image`` are turned back from OFT's convention (``oft_image``) into
     ``observation.images.agentview`` /
     ``observation.images.wrist`` (1, H, W, 3) uint8 when ``features`` names them (or is
-    ``None``); ``observation.*`` arrays in the body are kept as they are and win.
+    ``None``; they are checked either way); ``observation.*`` arrays in the body are kept as
+    they are and win.
+
+    Args:
+        body: the decoded body.
+        features: the served policy's input keys (None: undeclared).
+        specs: body key -> ``ObsSpec`` of the served policy (``observation_specs``); the
+            state and images rebuilt from OFT's fields are checked against it too.
 
     Raises:
-        BadRequest: not an object, ``state`` missing or not 8 finite numbers, an image that is
-            not HWC uint8 RGB, or a malformed ``observation.*`` / session field.
+        BadRequest: not an object, ``state`` missing, or a malformed session field.
+        BadObservation: ``state`` not 8 finite real numbers, an image that is not HWC uint8
+            RGB (of the policy's size), or a bad ``observation.*`` array.
     """
+    specs = specs or {}
     if not isinstance(body, dict):
         raise BadRequest(f"body must be a JSON object, got {type(body).__name__}")
     if "state" not in body:
         raise BadRequest(f"an OpenVLA-OFT body needs 'state' (keys: {sorted(body)[:8]})")
-    try:
-        state = np.asarray(body["state"], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise BadRequest("state must be 8 numbers") from None
-    if state.shape != (8,) or not np.all(np.isfinite(state)):
-        raise BadRequest(f"state must be 8 finite numbers, got shape {state.shape}")
-    obs = {STATE_KEY: state_from_libero(state)[None]}
+    state = check_observation("state", body["state"], ObsSpec(False, (8,)), np.float64)
+    rebuilt = state_from_libero(state)
+    if STATE_KEY in specs and STATE_KEY not in body:
+        _check_rebuilt(f"state (as {STATE_KEY})", rebuilt, specs[STATE_KEY])
+    obs = {STATE_KEY: rebuilt[None]}
     for name, key in LIBERO_IMAGES:
-        if name not in body or (features is not None and key not in features):
+        if name not in body:
             continue
-        image = body[name]
-        if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3):
-            raise BadRequest(f"{name} must be an (H, W, 3) uint8 array")
-        if image.shape[-1] != 3:
-            raise BadRequest(f"{name} must be (H, W, 3), got {image.shape}")
+        image = check_observation(name, body[name], ObsSpec(image=True))
+        if features is not None and key not in features:
+            continue  # checked, not mapped: the policy does not read it
+        if key in specs and key not in body:
+            _check_rebuilt(f"{name} (as {key})", image, specs[key])
         obs[key] = oft_image(image)[None]
-    obs.update(_observation_arrays(body))
+    obs.update(_observation_arrays(body, specs))
     return (obs, *_session_fields(body))
+
+
+def _check_rebuilt(name: str, arr: np.ndarray, spec: ObsSpec) -> None:
+    if spec.shape is not None and arr.shape != spec.shape:
+        raise BadObservation(
+            f"{name}: the served policy expects {spec.expected()}, got shape {arr.shape}"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
 # HTTP app
+
+
+def error_reason(exc: BaseException) -> str:
+    """``<ExceptionType>: <message>`` on one line (whitespace runs collapsed)."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def header_text(text: str, limit: int = MAX_HEADER_CHARS) -> str:
+    """``text`` as a header value: one line, ASCII (others backslash-escaped), ``limit`` chars."""
+    text = " ".join(text.split()).encode("ascii", "backslashreplace").decode("ascii")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def make_app(
@@ -410,15 +585,17 @@ def make_app(
                     raise BadRequest("an 'encoded' body must hold only the encoded string")
                 body = json_numpy.loads(body["encoded"])
             parsed = service.parse(body)
-        except MissingFeature as exc:
+        except (MissingFeature, BadObservation) as exc:
             return fail(400, str(exc))
         except Exception as exc:  # any decoding failure is the client's: 400, one line
             return fail(400, f"malformed body: {type(exc).__name__}: {exc}")
         try:
             chunk = await run_in_threadpool(service.infer, *parsed)
-        except Exception:  # as OpenVLA-OFT's deploy.py: log, answer "error"
-            log.error("policy raised on /act:\n%s", traceback.format_exc())
-            return JSONResponse("error")
+        except Exception as exc:  # as OpenVLA-OFT's deploy.py: log, answer "error"
+            reason = error_reason(exc)
+            log.error("policy raised on /act: %s", reason)
+            log.debug("policy traceback:\n%s", traceback.format_exc())
+            return JSONResponse("error", headers={ERROR_HEADER: header_text(reason)})
         text = json_numpy.dumps(chunk)
         if double_encoded:
             return JSONResponse(text)
@@ -523,6 +700,7 @@ def start_server(
     max_sessions: int = DEFAULT_MAX_SESSIONS,
     log_level: str = "warning",
     convention: str = "raw",
+    trust_processor_code: bool = False,
 ) -> ServerHandle:
     """Serve ``policy`` from a background thread (tests, notebooks).
 
@@ -535,6 +713,8 @@ def start_server(
         max_sessions: Sessions kept before the least recently used are dropped.
         log_level: uvicorn's log level.
         convention: ``"raw"`` or ``"libero"`` (OpenVLA-OFT bodies and actions).
+        trust_processor_code: a checkpoint directory's processor files may name steps by
+            ``"class"`` import path (code it names runs); off: such a checkpoint is refused.
 
     Returns:
         A handle with ``url``, ``port``, ``service`` and ``stop()``.
@@ -542,27 +722,33 @@ def start_server(
     Raises:
         ServeError: non-loopback ``host`` without ``token``, an unknown convention, or the
             server did not start.
+        InputError: an incomplete or corrupt checkpoint, or one naming code without trust
+            (``CheckpointError``, ``UntrustedCodeError``).
     """
     check_bind(host, token)
     if convention not in CONVENTIONS:
         raise ServeError(f"convention: {convention!r} not in {CONVENTIONS}")
     if isinstance(policy, str | Path):
-        policy = resolve_policy(str(policy))
+        policy = resolve_policy(str(policy), trust_processor_code=trust_processor_code)
     service = PolicyService(policy, max_sessions=max_sessions, convention=convention)
     app = make_app(service, token, max_body_bytes)
     return start_app(app, host, port, service=service, log_level=log_level)
 
 
-def resolve_policy(spec: str, device: str | None = None) -> Any:
+def resolve_policy(
+    spec: str, device: str | None = None, *, trust_processor_code: bool = False
+) -> Any:
     """The policy named by ``--policy``: a checkpoint directory or an argument-free registry name.
 
     Raises:
         ServeError: neither a directory nor a buildable registry name.
+        InputError: a checkpoint that is incomplete, corrupt, or names code without
+            ``trust_processor_code`` (``load_policy``).
     """
     from crest_train.policies import POLICIES, load_policy
 
     if Path(spec).is_dir():
-        return load_policy(spec, device=device)
+        return load_policy(spec, device=device, trust_processor_code=trust_processor_code)
     if spec in NOT_SERVABLE:
         raise ServeError(f"--policy {spec!r} cannot be served: {NOT_SERVABLE[spec]}")
     if spec in POLICIES:
@@ -615,6 +801,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--device", default=None, help="torch device of a checkpoint (default: its own)"
     )
+    parser.add_argument(
+        "--trust-processor-code",
+        action="store_true",
+        help="let a checkpoint's processor files name steps by 'class' import path: LeRobot "
+        "imports and calls them, so code the checkpoint names runs (default: refused)",
+    )
     parser.add_argument("--log-level", default="info", help="uvicorn log level")
     return parser
 
@@ -626,8 +818,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_bind(args.host, args.token)
         sock = _bind(args.host, args.port)
-        policy = resolve_policy(args.policy, device=args.device)
-    except (ServeError, OSError) as exc:
+        policy = resolve_policy(
+            args.policy, device=args.device, trust_processor_code=args.trust_processor_code
+        )
+    except (ServeError, InputError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     service = PolicyService(policy, max_sessions=args.max_sessions, convention=args.convention)

@@ -145,7 +145,8 @@ def test_policy_exception_answers_error_and_client_raises():
         client = RemotePolicy(server.url)
         with pytest.raises(RemotePolicyError) as err:
             client.act({"observation.state": np.full((1, 9), -1.0, np.float32)})
-    assert str(err.value) == f"server at {server.url} answered 'error' for /act"
+    reason = "RuntimeError: negative state"  # our server says why (X-Crest-Error)
+    assert str(err.value) == f"server at {server.url} answered 'error' for /act: {reason}"
 
 
 def test_malformed_bodies_are_400_one_line():
@@ -157,7 +158,6 @@ def test_malformed_bodies_are_400_one_line():
             b'{"instruction": "no observation"}',
             b'{"observation.state": {"__numpy__": "!!", "dtype": "<f4", "shape": [2]}}',
             b'{"observation.state": {"__numpy__": "AAAA", "dtype": "|O", "shape": [1]}}',
-            b'{"observation.state": ["a", "b"]}',
             b'{"observation.state": [1, 2], "reset": "yes"}',
             b'{"encoded": 3}',
         ]
@@ -166,6 +166,12 @@ def test_malformed_bodies_are_400_one_line():
             assert r.status_code == 400, raw
             msg = r.json()["error"]
             assert msg.startswith("malformed body: ") and "\n" not in msg
+        # a bad observation value: one line starting with its key (test_serve_inputs.py)
+        r = httpx.post(url, content=b'{"observation.state": ["a", "b"]}', timeout=10)
+        assert r.status_code == 400
+        assert r.json()["error"] == (
+            "observation.state: expected finite float array, got a list holding str"
+        )
 
 
 def test_body_limit_is_413():

@@ -212,19 +212,25 @@ def test_images_are_unrotated_and_extra_observations_pass_through():
 def test_malformed_libero_bodies_are_400():
     with start_server(ZeroPolicy(), convention="libero") as server:
         state = np.zeros(8)
-        cases = [
-            {"instruction": "no state"},
-            {"state": np.zeros(9)},
-            {"state": np.full(8, np.nan)},
-            {"state": state, "full_image": np.zeros((4, 4, 3), np.float32)},
-            {"state": state, "wrist_image": np.zeros((4, 4), np.uint8)},
-            {"state": state, "reset": "yes"},
+        cases = [  # (body, start of the one-line error)
+            ({"instruction": "no state"}, "malformed body: "),
+            ({"state": np.zeros(9)}, "state: expected finite float array of shape (8,)"),
+            ({"state": np.full(8, np.nan)}, "state: expected finite float array of shape (8,)"),
+            (
+                {"state": state, "full_image": np.zeros((4, 4, 3), np.float32)},
+                "full_image: expected uint8 image of shape (H, W, 3), got float32",
+            ),
+            (
+                {"state": state, "wrist_image": np.zeros((4, 4), np.uint8)},
+                "wrist_image: expected uint8 image",
+            ),
+            ({"state": state, "reset": "yes"}, "malformed body: "),
         ]
-        for body in cases:
+        for body, expected in cases:
             r = httpx.post(server.url + "/act", content=json_numpy.dumps(body), timeout=10)
             assert r.status_code == 400, body
             msg = r.json()["error"]
-            assert msg.startswith("malformed body: ") and "\n" not in msg
+            assert msg.startswith(expected) and "\n" not in msg, msg
         ok = {"state": state, "full_image": np.zeros((4, 4, 3), np.uint8)}
         r = httpx.post(server.url + "/act", content=json_numpy.dumps(ok), timeout=10)
         chunk = json_numpy.loads(r.text)  # zero action, gripper 0 -> OFT's 0.5
