@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from crest_train.audit.rollout import Job, run_jobs, run_open_loop
-from crest_train.audit.rows import RowWriter, row_key
+from crest_train.audit.rows import RowWriter, job_row_key
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.policies.base import Policy
 from crest_train.states.candidates import Candidate
@@ -179,10 +179,15 @@ def run_and_record(
     common: dict,
     desc: str,
     progress: bool = True,
+    max_restarts: int = 3,
 ) -> int:
     """Run the jobs not yet in ``writer`` and append their rows (+ ``common`` fields).
 
     ``envs`` is a list of envs (in-process) or an env pool (``crest_train.audit.executor``).
+    A pool worker that dies mid-batch: ``run_jobs`` restarts the pool and reruns that batch
+    whole (a batch's rows are yielded, so written, only once it has finished), so no row is
+    lost or doubled and the batches keep their make-up; after ``max_restarts`` it raises
+    ``WorkerDied`` (the rows of finished batches stay written, for a resume).
 
     Returns:
         Number of rows written now (0 when everything was already there: a resume).
@@ -191,13 +196,16 @@ def run_and_record(
     batch: list[dict] = []
 
     def done(job: Job) -> bool:
-        return writer.has(row_key(job.key))
+        return writer.has(job_row_key(job, common))
 
     # The full job list with a ``done`` check (not a filtered list): batches keep the make-up
     # of an uninterrupted run, so a resumed run's policy sees the same batches. Model lanes:
     # each env keeps to one demo's model (far fewer recompiles); rows are keyed, so their
     # order in the file is the batches'.
-    for out in run_jobs(envs, policy, jobs, desc=desc, progress=progress, done=done, lanes=True):
+    outs = run_jobs(
+        envs, policy, jobs, desc, progress, done=done, lanes=True, max_restarts=max_restarts
+    )
+    for out in outs:
         batch.append({**out, **common})
         if len(batch) >= len(envs):
             written += writer.append(batch)
@@ -272,7 +280,13 @@ def run_oracle(
     from crest_train.states.corrective import DemoTrackingExpert
 
     ks = {c.state_id: (c.demo, c.k) for c in plan.states}
-    todo = [j for j in oracle_jobs(plan, kind) if not writer.has(row_key(j.key))]
+
+    def done(j: Job) -> bool:  # the suffix oracle's row records the suffix's length
+        name, k = ks[j.key["state_id"]]
+        horizon = len(demos[name].actions[k:]) if kind == "oracle_suffix" else None
+        return writer.has(job_row_key(j, common, horizon))
+
+    todo = [j for j in oracle_jobs(plan, kind) if not done(j)]
     trackers: dict = {}
     rows = []
     for j in tqdm(todo, desc=kind.replace("_", " "), disable=not progress, leave=False):

@@ -11,7 +11,10 @@ rows, are those of the serial path.
 Env ``i`` lives on worker ``i % n_workers``, so a partial last batch still spreads over all
 workers. A job that raises or goes unstable inside a worker is an error result for that job
 only (``start_env`` / ``step_env`` catch it there); a worker that dies (killed, out of memory)
-raises :class:`WorkerDied` in the calling process, and the pool is then closed.
+raises :class:`WorkerDied` in the calling process (one line naming the executor, the worker
+and how it died), and the pool is then closed. ``restart()`` builds every worker afresh and
+opens the pool again; ``rollout.run_jobs`` does so and reruns the batch the death cut short
+(bounded: ``max_restarts`` per call), so a killed worker costs one batch, not the run.
 
 - ``serial``: :class:`SerialEnvPool`, the envs in this process (the default path).
 - ``process``: :class:`EnvPool`, ``multiprocessing`` workers (spawn context) over pipes, like
@@ -25,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import multiprocessing as mp
+import os
 import signal
 import sys
 import traceback
@@ -39,6 +43,7 @@ from crest_train.audit.rollout import (
     LocalEnvs,
     StartResult,
     StepResult,
+    WorkerDied,
     start_env,
     step_env,
 )
@@ -52,8 +57,16 @@ _POLL_S = 1.0
 """How often a waiting call checks that its worker is still alive, seconds."""
 
 
-class WorkerDied(RuntimeError):
-    """A pool worker exited or became unreachable (the pool is closed)."""
+__all__ = [
+    "EXECUTORS",
+    "EnvPool",
+    "RayEnvPool",
+    "SerialEnvPool",
+    "WorkerDied",
+    "WorkerEnvs",
+    "WorkerError",
+    "make_env_pool",
+]
 
 
 class WorkerError(RuntimeError):
@@ -104,6 +117,10 @@ class WorkerEnvs:
         """Number of envs (a Ray actor's readiness probe)."""
         return len(self.envs)
 
+    def pid(self) -> int:
+        """The worker's process id (a Ray actor's, for ``RayEnvPool.pids``)."""
+        return os.getpid()
+
     def start(self, items: Sequence[tuple[int, Job]]) -> list[StartResult]:
         """Start each ``(local env index, job)``."""
         return [start_env(self.envs[i], _writeable(job)) for i, job in items]
@@ -130,7 +147,14 @@ class WorkerEnvs:
 
 
 class _PoolBase:
-    """Scatter/gather over workers; subclasses implement ``_call`` (all workers in parallel)."""
+    """Scatter/gather over workers.
+
+    Subclasses implement ``_call`` (all workers in parallel), ``_spawn`` (build every worker)
+    and ``close``.
+    """
+
+    executor = ""
+    """The executor's name (:data:`EXECUTORS`), in :class:`WorkerDied` messages."""
 
     def __init__(self, n_envs: int, n_workers: int):
         self.layout = _layout(n_envs, n_workers)
@@ -191,6 +215,21 @@ class _PoolBase:
             for g, count in zip(ids, counts[w], strict=True):
                 out[g] = count
         return out
+
+    def restart(self) -> None:
+        """Build every worker afresh (fresh envs) and open the pool again.
+
+        After :class:`WorkerDied` (the pool closed itself); an open pool is closed first.
+
+        Raises:
+            WorkerError, WorkerDied: as when the pool was built.
+        """
+        self.close()
+        self.closed = False
+        self._spawn()
+
+    def _spawn(self) -> None:
+        raise NotImplementedError
 
     def __enter__(self):
         return self
@@ -262,6 +301,8 @@ class EnvPool(_PoolBase):
         WorkerError: a worker could not build its envs (with its traceback).
     """
 
+    executor = "process"
+
     def __init__(
         self,
         make_env: Callable[[], SimEnv],
@@ -270,9 +311,16 @@ class EnvPool(_PoolBase):
         context: str = "spawn",
     ):
         super().__init__(n_envs, n_workers)
-        ctx = mp.get_context(context)
-        self._conns = []
-        self._procs = []
+        self._make_env = make_env
+        self._ctx = mp.get_context(context)
+        self._conns: list = []
+        self._procs: list = []
+        self._spawn()
+
+    def _spawn(self) -> None:
+        """Start one process per worker and wait until each has built its envs."""
+        ctx, make_env = self._ctx, self._make_env
+        self._conns, self._procs = [], []
         try:
             for w, ids in enumerate(self.layout):
                 parent, child = ctx.Pipe()
@@ -304,7 +352,8 @@ class EnvPool(_PoolBase):
         how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
         self.close()
         return WorkerDied(
-            f"env worker {w} (pid {proc.pid}, envs {self.layout[w]}) died during {during}: {how}"
+            f"{self.executor} executor: env worker {w} (pid {proc.pid}, envs {self.layout[w]}) "
+            f"died during {during}: {how}"
         )
 
     def _send(self, w: int, msg: tuple) -> None:
@@ -388,6 +437,8 @@ class RayEnvPool(_PoolBase):
             constructor's exception) or died later.
     """
 
+    executor = "ray"
+
     def __init__(
         self,
         make_env: Callable[[], SimEnv],
@@ -400,16 +451,32 @@ class RayEnvPool(_PoolBase):
 
         super().__init__(n_envs, n_workers)
         self._ray = ray
-        self._owns_ray = not ray.is_initialized()
-        if self._owns_ray:
-            ray.init(**{"include_dashboard": False, **(init_kwargs or {})})
-        actor = ray.remote(num_cpus=num_cpus)(WorkerEnvs)
-        self._actors = [actor.remote(make_env, len(ids)) for ids in self.layout]
+        self._make_env = make_env
+        self._num_cpus = num_cpus
+        self._init_kwargs = init_kwargs
+        self._owns_ray = False
+        self._actors: list = []
+        self._spawn()
+
+    def _spawn(self) -> None:
+        """Start one actor per worker (and Ray, if it is not running) and wait until ready."""
+        ray = self._ray
+        if not ray.is_initialized():
+            ray.init(**{"include_dashboard": False, **(self._init_kwargs or {})})
+            self._owns_ray = True
+        actor = ray.remote(num_cpus=self._num_cpus)(WorkerEnvs)
+        self._actors = [actor.remote(self._make_env, len(ids)) for ids in self.layout]
         try:
             self._get({w: a.ready.remote() for w, a in enumerate(self._actors)}, "startup")
         except BaseException:
             self.close()
             raise
+
+    @property
+    def pids(self) -> list[int]:
+        """Process ids of the actors (on their nodes)."""
+        refs = {w: a.pid.remote() for w, a in enumerate(self._actors)}
+        return list(self._get(refs, "'pid'").values())
 
     def _get(self, refs: dict[int, Any], during: str) -> dict[int, Any]:
         ray = self._ray
@@ -418,9 +485,12 @@ class RayEnvPool(_PoolBase):
             try:
                 out[w] = ray.get(ref)
             except ray.exceptions.RayActorError as exc:
-                self.close()
+                self._stop_actors()  # Ray stays up for a restart(); close() shuts down ours
+                self.closed = True
+                why = (str(exc).strip().splitlines() or [type(exc).__name__])[0].rstrip(".")
                 raise WorkerDied(
-                    f"ray env actor {w} (envs {self.layout[w]}) died during {during}: {exc}"
+                    f"{self.executor} executor: env actor {w} (envs {self.layout[w]}) died "
+                    f"during {during}: {why}"
                 ) from exc
             except ray.exceptions.RayTaskError as exc:
                 raise WorkerError(f"ray env actor {w} failed in {during}:\n{exc}") from exc
@@ -432,19 +502,31 @@ class RayEnvPool(_PoolBase):
         }
         return self._get(refs, f"'{method}'")
 
-    def close(self) -> None:
-        """Close the actors' envs, kill the actors, and shut down a Ray started here."""
-        if self.closed:
-            return
-        self.closed = True
+    def _stop_actors(self) -> None:
+        """Close the live actors' envs and kill every actor."""
         ray = self._ray
         for a in self._actors:
             with contextlib.suppress(Exception):  # a dead actor has nothing to close
                 ray.get(a.close.remote(), timeout=30)
-            ray.kill(a)
+            with contextlib.suppress(Exception):
+                ray.kill(a)
         self._actors = []
+
+    def restart(self) -> None:
+        """Start every actor afresh (Ray itself stays up); see :meth:`_PoolBase.restart`."""
+        if not self.closed:
+            self._stop_actors()
+        self.closed = False
+        self._spawn()
+
+    def close(self) -> None:
+        """Close the actors' envs, kill the actors, and shut down a Ray started here."""
+        if not self.closed:
+            self.closed = True
+            self._stop_actors()
         if self._owns_ray:
-            ray.shutdown()
+            self._owns_ray = False
+            self._ray.shutdown()
 
 
 def make_env_pool(

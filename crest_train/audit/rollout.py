@@ -19,11 +19,19 @@ observations of a job's restore and perturbation, the one after its last step, a
 A job that raises or goes numerically unstable (non-finite qpos, or a MuJoCo instability
 warning: bad qpos / qvel / qacc / ctrl, after which MuJoCo silently resets the state) ends as
 ``status="error"`` with its reason: never a silent success or failure.
+
+A worker of an env pool that dies (killed, out of memory) is not a job's failure: the pool
+raises :class:`WorkerDied`, and :func:`run_jobs` restarts the pool and reruns that whole batch
+(same jobs, same envs, the global RNGs put back to the batch's start), so the rows are those of
+an uninterrupted run; a batch's outcomes are yielded only once it has finished.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
+import random
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -36,6 +44,8 @@ from crest_train.envs.cameras import IMAGE_KEY_PREFIX
 from crest_train.policies.base import Policy
 from crest_train.states.perturbations import PERTURBATIONS
 
+log = logging.getLogger(__name__)
+
 INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
 """MuJoCo warnings that mean the simulation went unstable (``mj_step`` resets the data after
 a bad qpos / qvel / qacc unless autoreset is disabled, so qpos alone would look fine)."""
@@ -43,6 +53,14 @@ a bad qpos / qvel / qacc unless autoreset is disabled, so qpos alone would look 
 RENDER_MODES = ("on_query", "every_step")
 """``run_batch``'s ``render``: images only where the policy's ``needs_images`` says it reads
 them (the default), or at every step (what a policy without ``needs_images`` gets anyway)."""
+
+
+class WorkerDied(RuntimeError):
+    """An env pool's worker (process or Ray actor) exited or became unreachable.
+
+    Its message is one line naming the executor, the worker and how it died; the pool is
+    closed (``restart()`` opens it again, as :func:`run_jobs` does).
+    """
 
 
 @dataclass(frozen=True)
@@ -112,6 +130,9 @@ class EnvBackend(Protocol):
     def close(self) -> None:
         """Release the envs."""
         ...
+
+    # Optional: ``restart() -> None``, rebuild every worker after :class:`WorkerDied` (env
+    # pools with workers; :func:`run_jobs` calls it and reruns the batch).
 
 
 def _without_images(env: SimEnv):
@@ -422,6 +443,27 @@ def model_lanes(jobs: Sequence[Job], n_envs: int) -> list[list[Job]]:
     return [[lane[b] for lane in lanes if b < len(lane)] for b in range(length)]
 
 
+def _rng_states() -> tuple:
+    """The global RNG states a policy may draw from: Python's, NumPy's, torch's (if loaded)."""
+    torch = sys.modules.get("torch")
+    cuda = None
+    if torch is not None and torch.cuda.is_initialized():
+        cuda = torch.cuda.get_rng_state_all()
+    cpu = torch.random.get_rng_state() if torch is not None else None
+    return random.getstate(), np.random.get_state(), cpu, cuda
+
+
+def _set_rng_states(states: tuple) -> None:
+    """Put back what :func:`_rng_states` took."""
+    py, np_state, cpu, cuda = states
+    random.setstate(py)
+    np.random.set_state(np_state)
+    if cpu is not None:
+        sys.modules["torch"].random.set_rng_state(cpu)
+    if cuda is not None:
+        sys.modules["torch"].cuda.set_rng_state_all(cuda)
+
+
 def run_jobs(
     envs: Sequence[SimEnv] | EnvBackend,
     policy: Policy,
@@ -431,6 +473,7 @@ def run_jobs(
     done: Callable[[Job], bool] | None = None,
     lanes: bool = False,
     render: str = "on_query",
+    max_restarts: int = 3,
 ) -> Iterator[dict]:
     """Run all jobs in batches of ``len(envs)``, yielding outcomes as each batch finishes.
 
@@ -449,13 +492,42 @@ def run_jobs(
             instead of consecutive slices of ``jobs``.
         render: when images are rendered: ``"on_query"`` or ``"every_step"`` (see
             :func:`run_batch`).
+        max_restarts: how many times this call may restart a pool whose worker died
+            (:class:`WorkerDied`; the batch it cut short reruns whole, see the module
+            docstring), one log line each.
+
+    Raises:
+        WorkerDied: a worker died once more after ``max_restarts`` restarts (the last death's
+            line, with the count), or died in envs that cannot restart (no ``restart()``).
     """
-    chunks = model_lanes(jobs, len(envs)) if lanes else list(_chunks(jobs, len(envs)))
+    backend = as_backend(envs)
+    chunks = model_lanes(jobs, len(backend)) if lanes else list(_chunks(jobs, len(backend)))
     if done is not None:
         chunks = [c for c in chunks if not all(done(j) for j in c)]
+    restart = getattr(backend, "restart", None)
+    restarts = 0
     bar = tqdm(total=sum(map(len, chunks)), desc=desc, disable=not progress, leave=False)
     for chunk in chunks:
-        outs = run_batch(envs, policy, chunk, render=render)
+        rngs = _rng_states() if restart is not None else None
+        while True:
+            try:
+                outs = run_batch(backend, policy, chunk, render=render)
+                break
+            except WorkerDied as exc:
+                if restart is None:
+                    raise
+                if restarts >= max_restarts:
+                    raise WorkerDied(f"{exc}; gave up after {restarts} restarts") from exc
+                restarts += 1
+                log.warning(
+                    "%s; restart %d of %d: rebuilding the workers, rerunning its batch of %d jobs",
+                    exc,
+                    restarts,
+                    max_restarts,
+                    len(chunk),
+                )
+                restart()
+                _set_rng_states(rngs)
         bar.update(len(chunk))
         yield from outs
     bar.close()
