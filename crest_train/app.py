@@ -5,7 +5,10 @@ split) -> save checkpoint -> re-audit on the same matched audit set -> report. W
 (``task=suite_default``) every task gets its own demos, policy and stages (state-only policies
 differ in observation size per task), all rows go to one ``rows.jsonl`` and the report pools
 over tasks with task-clustered statistics. Every step that writes something is resumable: a
-rerun in the same run directory reuses the demo files, the checkpoints and the rows written.
+rerun in the same run directory reuses the demo files, the checkpoints and the rows written,
+when it is a run of the same config (``crest_train.provenance``: the directory's identity and
+each artefact's provenance record are checked before anything runs; ``resume=new`` / ``force``
+say what a rerun of another config does).
 
 The parts are built by the rooms that own them and handed in here: demos by
 ``datasets.prepare``, verified sets, official starts, reset states and labellers by
@@ -21,23 +24,40 @@ from __future__ import annotations
 import functools
 import gc
 import json
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
+from crest_train.audit.rows import write_atomic
 from crest_train.config import Config
 from crest_train.plugins import arm_algos, task_names
-from crest_train.provenance import code_version, config_hash, render_provenance, save_config
+from crest_train.provenance import (
+    claim_run,
+    code_version,
+    config_hash,
+    render_provenance,
+    resolve_run_dir,
+    save_config,
+    stage_name,
+)
 from crest_train.taskrun import TaskRun, images_off, make_task_env, task_view
 
 
 class Runner:
-    """Holds the run's parts; each method is one step of the loop."""
+    """Holds the run's parts; each method is one step of the loop.
+
+    ``run_dir`` is where the run was asked to write; ``self.run_dir`` where it does
+    (``provenance.resolve_run_dir``: the same, or with ``resume=new`` a directory of its own).
+
+    Raises:
+        InputError: ``run_dir`` holds a run of another config (one line naming the fields).
+    """
 
     def __init__(self, cfg: Config, run_dir: Path, command: str = ""):
-        self.cfg, self.run_dir, self.command = cfg, Path(run_dir), command
+        self.cfg, self.run_dir, self.command = cfg, resolve_run_dir(cfg, Path(run_dir)), command
         self.progress = cfg.progress
         self.info: dict = {"command": command, "stages": [], "stage_times_s": {}, "budgets": {}}
         self.common = {"code_version": code_version(), "config_hash": config_hash(cfg)}
@@ -81,7 +101,7 @@ class Runner:
         from crest_train.audit.report import build_report
 
         t0 = time.time()
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.claim()
         save_config(self.cfg, self.run_dir / "config.json")
         try:
             self.setup()
@@ -102,8 +122,29 @@ class Runner:
             for tr in self.tasks.values():
                 tr.close()
         self.info["wall_time_s"] = time.time() - t0
-        (self.run_dir / "run_info.json").write_text(json.dumps(self.info, indent=2))
+        write_atomic(self.run_dir / "run_info.json", json.dumps(self.info, indent=2))
         return build_report(self.run_dir)
+
+    def claim(self) -> None:
+        """Check what the run would reuse and record the run dir's identity, before any work.
+
+        ``provenance.claim_run``: every demo file and checkpoint found where this run makes
+        one must carry a matching provenance record (under ``resume=force`` it is reused with a
+        warning, and rows keep the directory's ``config_hash``).
+
+        Raises:
+            InputError: the first artefact whose record does not match (one line).
+        """
+        from crest_train.policies.build import trainable
+
+        cfg = self.cfg
+        tasks = [(tr.task, tr.dir, asdict(tr.view)) for tr in self.tasks.values()]
+        trains_base = trainable(cfg.policy.type) and not cfg.policy.checkpoint
+        rows_hash, notes = claim_run(cfg, self.run_dir, tasks, arm_algos(cfg), trains_base)
+        for note in notes:
+            print(f"crest_train: {note}", file=sys.stderr)
+        if rows_hash != self.common["config_hash"]:
+            self.common.update(config_hash=rows_hash, forced_config_hash=config_hash(cfg))
 
     def setup(self) -> None:
         """Per task: demos, the verified sets and official starts; then one matched plan."""
@@ -142,7 +183,7 @@ class Runner:
                 t: {k: v for k, v in r.items() if k != "per_demo"} for t, r in replay.items()
             }
         entries = [e for tr in self.tasks.values() for e in tr.entries]
-        (self.run_dir / "verified.json").write_text(json.dumps(entries, indent=1))
+        write_atomic(self.run_dir / "verified.json", json.dumps(entries, indent=1))
 
     def _done_with(self, tr: TaskRun) -> None:
         """Free a suite task's envs until its next phase (one task's envs alive at a time).
@@ -249,7 +290,7 @@ class Runner:
     ) -> tuple[str, dict]:
         """Train round i of ``arm`` for every task from ``parent``'s policies (or reload them)."""
         chain = arm if train_seed == 0 else f"{arm}_s{train_seed}"
-        name = f"{i}_{chain}"
+        name = stage_name(i, arm, train_seed)
         self.info.setdefault("parents", {})[name] = parent
         self.info.setdefault("arms", {})[name] = arm
         if self.cfg.train_seeds > 1:

@@ -26,7 +26,7 @@ def run_from_hydra(cfg: DictConfig, command: str) -> float | None:
     from hydra.core.hydra_config import HydraConfig
 
     obj = validated(cfg)
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    run_dir = _run_dir(obj, Path(HydraConfig.get().runtime.output_dir))
     os.environ.setdefault("WANDB_DIR", str(run_dir))
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
@@ -47,6 +47,26 @@ def run_from_hydra(cfg: DictConfig, command: str) -> float | None:
     last = metrics["per_stage"][metrics["stages"][-1]]
     print(f"report: {run_dir / 'report.md'}")
     return last.get("auc")
+
+
+def _run_dir(obj, hydra_dir: Path) -> Path:
+    """Where the run writes: Hydra's run dir, or its ``resume=new`` subdir (``provenance``).
+
+    A run dir that holds a run of another config stops here (one line, exit 2), before
+    anything is imported, read or written.
+    """
+    from crest_train.errors import InputError
+    from crest_train.provenance import resolve_run_dir
+
+    try:
+        run_dir = resolve_run_dir(obj, hydra_dir)
+    except InputError as exc:
+        print(f"crest_train: {str(exc).splitlines()[0]}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if run_dir != hydra_dir:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        print(f"resume=new: this config runs in {run_dir}")
+    return run_dir
 
 
 def _wandb_place(run_dir: Path) -> tuple[Path, int | None, list[str]]:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from hydra.experimental.callback import Callback
 
-from crest_train.audit.rows import read_rows, row_key
+from crest_train.audit.rows import read_rows, rollout_key
 
 
 def find_runs(paths: list[Path]) -> list[Path]:
@@ -45,7 +45,7 @@ def merge_runs(runs: list[Path]) -> tuple[list[dict], dict]:
         raise ValueError(f"runs audited different matched sets (subset_hash {sorted(hashes)})")
     for run in runs:
         for row in read_rows(run / "rows.jsonl"):
-            k = row_key(row)
+            k = rollout_key(row)  # runs of a sweep differ in config, not in a shared rollout
             if k in rows and rows[k][0]["success"] != row["success"]:
                 raise ValueError(f"{run}: row {k} disagrees with {rows[k][1]}")
             rows.setdefault(k, (row, run))

@@ -145,6 +145,15 @@ class PolicyConfig:
     checkpoint: str | None = None
     url: str | None = None
     instruction: str = ""
+    tries: int = 6
+    """Remote policies: attempts per request on connection errors, time-outs and 5xx answers."""
+    backoff_s: float = 1.0
+    """Remote policies: first sleep between attempts, seconds (doubles each retry: 31 s in all
+    for 6 tries). A request whose tries run out ends its batch's rollouts as transient error
+    rows, redone by a rerun."""
+    give_up_after: int = 3
+    """Remote policies: requests in a row left unanswered after which the run stops with one
+    line (0: never; an answered request resets the count)."""
     binarize_gripper: bool = True
     """openvla_oft_remote: snap the answered gripper to its sign (OpenVLA-OFT's LIBERO eval)."""
     send_obs: bool = False
@@ -176,6 +185,13 @@ class PolicyConfig:
             )
         if self.type in ("remote", "openvla_oft_remote"):
             check(bool(self.url), "policy.url", f"policy '{self.type}' needs policy.url")
+        check(self.tries >= 1, "policy.tries", f"must be >= 1, got {self.tries}")
+        check(self.backoff_s >= 0, "policy.backoff_s", f"must be >= 0, got {self.backoff_s}")
+        check(
+            self.give_up_after >= 0,
+            "policy.give_up_after",
+            f"must be >= 0, got {self.give_up_after}",
+        )
         if self.inputs is not None:
             known = ("observation.state", "observation.environment_state")
             bad = [k for k in self.inputs if k not in known and not k.startswith(_IMAGE_PREFIX)]
@@ -473,10 +489,20 @@ class Config:
     <this run>`` puts it beside that run's base."""
     audit_parent: str = "0_base"
     """The stage ``audit_stage`` was fine-tuned from (the comparison's gain is against it)."""
+    resume: str = "check"
+    """What a rerun in a run directory that holds a run of another config does
+    (``crest_train.provenance``): ``check`` stops with one line naming the changed fields;
+    ``new`` runs this config in ``<run dir>/identities/<config_hash>_v<version>/``, a directory
+    of its own; ``force`` reuses the directory's demos, checkpoints and rows anyway (unsafe)."""
 
     def __post_init__(self) -> None:
         check(self.stages >= 0, "stages", f"must be >= 0, got {self.stages}")
         check(self.train_seeds >= 1, "train_seeds", f"must be >= 1, got {self.train_seeds}")
+        check(
+            self.resume in ("check", "new", "force"),
+            "resume",
+            f"must be check, new or force, got '{self.resume}'",
+        )
         check(
             self.audit_stage == "0_base" or self.stages == 0,
             "audit_stage",

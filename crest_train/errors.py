@@ -10,3 +10,11 @@ from __future__ import annotations
 
 class InputError(ValueError):
     """A user input (a file, a field, a policy) the run cannot use; the CLI prints one line."""
+
+
+class NonFiniteLossError(InputError):
+    """Training met a NaN or infinite loss (BC or a fine-tuning stage); the CLI prints one line.
+
+    The message names the stage and the step; the training stops before the optimizer applies
+    that step, so nothing trained on it is saved.
+    """

@@ -301,6 +301,7 @@ class TaskRun:
     def harvest_reached(self, a: AuditConfig, policy) -> dict:
         """Verify the base policy's own held-out states; plan their audit; returns counts."""
         from crest_train.audit.policy_states import harvest, verify_reached
+        from crest_train.audit.rows import write_atomic
         from crest_train.policies.scripted import ScriptedPolicy
         from crest_train.states.verified import verdict_counts
         from crest_train.tasks import make_expert
@@ -315,7 +316,7 @@ class TaskRun:
         entries = [
             {**asdict(v), "verifier": verifier.policy_id, "verified": v.verified} for v in verdicts
         ]
-        (self.dir / "policy_reached.json").write_text(json.dumps(entries, indent=1))
+        write_atomic(self.dir / "policy_reached.json", json.dumps(entries, indent=1))
         return {**verdict_counts(verdicts), "verifier": verifier.policy_id}
 
 

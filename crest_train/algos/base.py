@@ -122,6 +122,7 @@ class Stage:
             seed=ctx.seed,
             lr=self.cfg.lr,
             progress=ctx.progress,
+            stage=f"{ctx.stage_name or self.name} fine-tuning",
         )
         budget = {**budget, "grad_steps": self.cfg.finetune_steps}
         n_new = int(new["action"].shape[0]) if new else 0

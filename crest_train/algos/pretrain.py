@@ -56,6 +56,7 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
         seed=cfg.seed,
         lr=cfg.policy.lr,
         progress=progress,
+        stage=f"{ckpt.name} BC",
     )
     policy.save(ckpt)
     cameras = [k.removeprefix("observation.images.") for k in keys if "images." in k]

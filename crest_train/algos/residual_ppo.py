@@ -280,7 +280,9 @@ def _train(cfg, ctx: StageContext, policy: ResidualPolicy) -> tuple[dict, dict]:
         stats["collect_s"] += time.perf_counter() - t0
         stats["frames"] += batch.numel()
         t1 = time.perf_counter()
-        losses.append(ppo_update(cfg, batch, loss_module, gae, optim, gen, stats))
+        losses.append(
+            ppo_update(cfg, batch, loss_module, gae, optim, gen, stats, ctx.stage_name or NAME)
+        )
         stats["update_s"] += time.perf_counter() - t1
         done = env.pop_outcomes()
         outcomes += done
@@ -303,8 +305,13 @@ def ppo_loss(actor, value_net: ValueNet):
     return loss, gae
 
 
-def ppo_update(cfg, batch, loss_module, gae, optim, gen, stats) -> float:
-    """GAE on the batch, then ``ppo_epochs`` x minibatch PPO steps; mean total loss."""
+def ppo_update(cfg, batch, loss_module, gae, optim, gen, stats, stage: str = NAME) -> float:
+    """GAE on the batch, then ``ppo_epochs`` x minibatch PPO steps; mean total loss.
+
+    Raises:
+        NonFiniteLossError: a minibatch's loss is NaN or infinite (one line naming ``stage``,
+            the grad step and the loss terms), before that step changes any weight.
+    """
     with torch.no_grad():
         gae(batch)
     flat = batch.reshape(-1)
@@ -313,6 +320,8 @@ def ppo_update(cfg, batch, loss_module, gae, optim, gen, stats) -> float:
         for idx in torch.randperm(flat.numel(), generator=gen).split(cfg.ppo_minibatch):
             out = loss_module(flat[idx])
             loss = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+            if not torch.isfinite(loss.detach()):
+                _non_finite(stage, stats["grad_steps"] + 1, out)
             optim.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(loss_module.parameters(), MAX_GRAD_NORM)
@@ -320,6 +329,17 @@ def ppo_update(cfg, batch, loss_module, gae, optim, gen, stats) -> float:
             stats["grad_steps"] += 1
             totals.append(float(loss.detach()))
     return float(np.mean(totals))
+
+
+def _non_finite(stage: str, step: int, out) -> None:
+    from crest_train.errors import NonFiniteLossError
+
+    keys = ("loss_objective", "loss_critic", "loss_entropy")
+    terms = ", ".join(f"{k}={float(out[k].detach()):.4g}" for k in keys)
+    raise NonFiniteLossError(
+        f"{stage} PPO: non-finite loss at grad step {step} ({terms}); stopped (check the "
+        "data for NaN / inf and lower algo.rl_lr)"
+    )
 
 
 def _report(stats, losses, outcomes, curriculum) -> tuple[dict, dict]:

@@ -1,13 +1,16 @@
 """Per-stage audit metrics computed from rows alone (never from in-memory counters).
 
 JSON-ready: sigma keys are strings (``f"{sigma:g}"``); rates are fractions; error rows are
-excluded from every rate and counted.
+excluded from every rate and counted. A statistic that error rows leave without data (a sigma
+whose rows all errored, a stage with no ok clean row) is NaN here, null in ``metrics.json``
+(``report.json_ready``), and each stage's ``undefined`` says why (statistic -> reason).
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections import defaultdict
+import math
+from collections import Counter, defaultdict
 from collections.abc import Sequence
 
 import numpy as np
@@ -25,6 +28,7 @@ from crest_train.audit.tables import (
     eef_auc,
     excluded_state_bounds,
     fidelity_table,
+    joint_limit_flags,
     leave_one_task_out,
     per_task_auc,
     ranking_correlation,
@@ -53,7 +57,16 @@ def _rate(rows: Sequence[dict]) -> dict:
 
 
 def _mean(xs: Sequence[float]) -> float:
-    return float(sum(xs) / len(xs)) if xs else 0.0
+    return float(sum(xs) / len(xs)) if xs else float("nan")
+
+
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def errored(d: dict) -> str:
+    """Why a rate dict (``_rate``) with no ok row is undefined: ``all N rows errored``."""
+    return f"all {d['errors']} rows errored" if d["errors"] else "no rows"
 
 
 def _by_sigma(rows: Sequence[dict]) -> dict[float, list[dict]]:
@@ -80,7 +93,10 @@ def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
     With the grid holding 0 and ``auc_upper``: ``auc``, ``gap`` (R_0 - R_upper), ``radius``
     (alpha 0.8), ``radii`` (alpha -> radius, ``tables.RADIUS_ALPHAS``), ``gaps`` (sigma ->
     R_0 - R_sigma) and ``eef_auc`` (the AUC over the measured EEF displacement,
-    ``tables.eef_auc``; absent when no displacement was measured).
+    ``tables.eef_auc``; absent when no displacement was measured). ``undefined``: statistic ->
+    why it is NaN (``R_<sigma>``: all its rows errored; ``auc`` and ``eef_auc``: a point in
+    [0, auc_upper] is undefined; ``radius``: R_0 is undefined; the radius is otherwise taken
+    over the defined points).
     """
     by_sigma = _by_sigma(crest)
     r_sigma = {s: _rate(rs) for s, rs in by_sigma.items()}
@@ -99,6 +115,7 @@ def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
     }
     sig = list(r_sigma)
     rates = [r_sigma[s]["rate"] for s in sig]
+    undefined = {f"R_{s:g}": errored(d) for s, d in r_sigma.items() if not d["n"]}
     if 0.0 in r_sigma and any(abs(s - auc_upper) < 1e-12 for s in sig):
         out["auc"] = small_disturbance_auc(sig, rates, upper=auc_upper)
         up = min(sig, key=lambda s: abs(s - auc_upper))
@@ -106,8 +123,20 @@ def curve_metrics(crest: Sequence[dict], auc_upper: float) -> dict:
         out["radius"] = recovery_radius(sig, rates)
         out["radii"] = {f"{a:g}": v for a, v in recovery_radii(sig, rates).items()}
         out["gaps"] = {f"{s:g}": r_sigma[0.0]["rate"] - r_sigma[s]["rate"] for s in sig if s}
-        with contextlib.suppress(ValueError):  # no EEF displacement measured at auc_upper
-            out["eef_auc"] = eef_auc(crest, auc_upper)
+        gone = [s for s in sig if s <= up and not r_sigma[s]["n"]]
+        if len(gone) == 1:
+            undefined["auc"] = f"R_{gone[0]:g}: {errored(r_sigma[gone[0]])}"
+        elif gone:
+            undefined["auc"] = ", ".join(f"R_{s:g}" for s in gone) + ": all rows errored"
+        if gone:
+            undefined["eef_auc"] = undefined["auc"]
+        else:
+            with contextlib.suppress(ValueError):  # no EEF displacement measured at auc_upper
+                out["eef_auc"] = eef_auc(crest, auc_upper)
+        if not r_sigma[0.0]["n"]:
+            undefined["radius"] = undefined["gap"] = f"R_0: {errored(r_sigma[0.0])}"
+    if undefined:
+        out["undefined"] = undefined
     return out
 
 
@@ -142,7 +171,10 @@ def stage_metrics(
         leave-one-task-out rates and, with one task, the reason there are none),
         ``fidelity`` (Table XV, ``tables.fidelity_table``), ``start_slice`` (the
         start-perturbation AUC, ``tables.start_auc``, with ``crest_per_task`` and
-        ``correlation``: Pearson r of per-task start-AUC vs CREST AUC[0, auc_upper]).
+        ``correlation``: Pearson r of per-task start-AUC vs CREST AUC[0, auc_upper]);
+        ``joint_limits`` (issue 19: ``tables.joint_limit_flags`` of the crest rows, errors
+        included: per sigma the rows whose perturbation pushed an arm joint past its range);
+        ``undefined`` (statistic -> why it is NaN, see :func:`curve_metrics`).
     """
     starts = [r for r in rows if r["kind"] == "official_start"]
     official = [r for r in starts if float(r["sigma"]) == 0.0]
@@ -161,13 +193,14 @@ def stage_metrics(
     out["errors"] = sum(r["status"] != "ok" for r in rows)
     if crest:
         out["bootstrap"] = _jsonable(bootstrap_table(crest, n_boot=n_boot, seed=seed))
-        if any(float(r["sigma"]) == 0.0 for r in crest):
+        if any(float(r["sigma"]) == 0.0 and r["status"] == "ok" for r in crest):
             out["per_task"] = _jsonable(per_task_auc(crest, upper=None))
         out["scale_audit"] = _jsonable(scale_audit(crest, expert_states))
         out["seed_groups"] = _jsonable(seed_groups(crest))
         out["retention"] = _jsonable(retention_table(crest, per_task_validity))
         out["loto"] = _jsonable({s: leave_one_task_out(rs) for s, rs in _by_sigma(crest).items()})
         out["fidelity"] = _jsonable(fidelity_table(crest))
+        out["joint_limits"] = _jsonable(joint_limit_flags(crest))
     if starts:
         out["start_slice"] = start_slice(starts, crest, auc_upper)
     if crest and oracle:
@@ -177,8 +210,11 @@ def stage_metrics(
     if n_candidates and crest:
         bounds = {}
         for s, d in out["r_sigma"].items():
-            n_cand = n_candidates * max(1, d["n"] // max(1, out["states"]))  # x noise seeds
-            if d["n"] <= n_cand:
+            run = d["n"] + d["errors"]  # the sigma's rollouts, ok or not
+            n_cand = n_candidates * max(1, run // max(1, out["states"]))  # x noise seeds
+            if not d["n"]:
+                out.setdefault("undefined", {})[f"excluded_bounds_{s}"] = errored(d)
+            elif d["n"] <= n_cand:
                 bounds[s] = excluded_state_bounds(d["k"], d["n"], n_cand)
         out["excluded_bounds"] = bounds
     return out
@@ -200,9 +236,10 @@ def start_slice(starts: Sequence[dict], crest: Sequence[dict], auc_upper: float)
         return out
     if not any(float(r["sigma"]) == 0.0 for r in ok):
         return out
-    pt = per_task_auc(ok, upper=auc_upper)["per_task"]
+    pt = per_task_auc(crest, upper=auc_upper)["per_task"]
     out["crest_per_task"] = {t: v["auc"] for t, v in pt.items()}
-    out["correlation"] = ranking_correlation(out["per_task"], out["crest_per_task"])
+    both = {t: v for t, v in out["crest_per_task"].items() if _finite(v)}  # errored tasks out
+    out["correlation"] = ranking_correlation(out["per_task"], both)
     return out
 
 
@@ -270,12 +307,13 @@ def state_aucs(crest: Sequence[dict], upper: float) -> dict[str, float]:
 
     AUC is linear in the rates, so the mean of per-state AUCs is the pooled AUC of a matched
     set, and a paired bootstrap over states gives the AUC gain's interval. States with an
-    error row or a missing grid point are left out.
+    error row in [0, upper] or a missing grid point are left out (an error above ``upper``,
+    outside the AUC, leaves the state in).
     """
     per: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
     bad = set()
     for r in crest:
-        if r["status"] != "ok":
+        if r["status"] != "ok" and float(r["sigma"]) <= upper + 1e-12:
             bad.add(r["state_id"])
         per[r["state_id"]][float(r["sigma"])].append(float(bool(r["success"])))
     out = {}
@@ -405,7 +443,8 @@ def rank_by_gain(per: dict, stages: Sequence[str]) -> dict:
 
     def key(s: str) -> float:
         h = per[s].get("headline_gain")
-        return -(h["estimate"] if h else per[s]["auc_gain_base"])
+        g = h["estimate"] if h else per[s]["auc_gain_base"]
+        return -g if _finite(g) else math.inf  # an undefined gain ranks last
 
     held.sort(key=key)
     return {"held": held, "not_held": [s for s in later if s not in held]}
@@ -467,7 +506,9 @@ def run_metrics(
             m["auc_gain_base"] = m["auc"] - base["auc"]
             m["auc_gain_ci"] = auc_gain_ci(crest[stages[0]], crest[s], auc_upper)
             r0, b0 = m["r_sigma"]["0"]["rate"], base["r_sigma"]["0"]["rate"]
-            m["clean_within_tol"] = bool(abs(r0 - b0) <= clean_tol + 1e-12)
+            m["clean_within_tol"] = (
+                bool(abs(r0 - b0) <= clean_tol + 1e-12) if _finite(r0 - b0) else None
+            )
             m["clean_evidence"] = clean_evidence(crest[stages[0]], crest[s], auc_upper, n_boot)
             verdict = clean_verdict(m["clean_evidence"], r0, b0, clean_margin, clean_tol)
             m["clean_verdict"], m["clean_held"] = verdict, verdict["held"]
@@ -492,7 +533,7 @@ def run_metrics(
     both = [
         s
         for s in stages
-        if "auc" in per[s] and (per[s].get("start_slice") or {}).get("auc") is not None
+        if _finite(per[s].get("auc")) and _finite((per[s].get("start_slice") or {}).get("auc"))
     ]
     if both:
         out["start_vs_crest_stages"] = ranking_correlation(
@@ -501,4 +542,65 @@ def run_metrics(
     tasks = per_task_stages(rows, stages, auc_upper)
     if len(tasks) > 1:
         out["per_task_stages"] = tasks
+    out["error_rows"] = error_summary(rows)
+    out["joint_limits"] = joint_limit_summary(per, stages)
     return out
+
+
+def error_summary(rows: Sequence[dict]) -> dict:
+    """Every error row of the run, grouped by (stage, kind, sigma), with its commonest reason.
+
+    Returns:
+        ``n`` (error rows), ``n_rows`` (all rows), ``groups``: one dict per (stage, kind,
+        sigma) group with an error, in stage / kind / sigma order: ``stage``, ``kind``,
+        ``sigma`` (string), ``errors``, ``rows`` (the group's rows, ok or not), ``message``
+        (the commonest ``error`` text), ``messages`` (distinct texts).
+    """
+    groups: dict = defaultdict(list)
+    for r in rows:
+        groups[(r["stage"], r["kind"], float(r["sigma"]))].append(r)
+    out = []
+    for (stage, kind, sigma), rs in sorted(groups.items()):
+        bad = [str(r.get("error") or "") for r in rs if r["status"] != "ok"]
+        if not bad:
+            continue
+        msgs = Counter(bad)
+        out.append(
+            {
+                "stage": stage,
+                "kind": kind,
+                "sigma": f"{sigma:g}",
+                "errors": len(bad),
+                "rows": len(rs),
+                "message": msgs.most_common(1)[0][0] or "(no message)",
+                "messages": len(msgs),
+            }
+        )
+    return {"n": sum(g["errors"] for g in out), "n_rows": len(rows), "groups": out}
+
+
+def joint_limit_summary(per: dict, stages: Sequence[str]) -> dict:
+    """Per perturbed sigma, the crest rows of all stages that pushed an arm joint past its limit.
+
+    Sums each stage's ``joint_limits`` (``tables.joint_limit_flags``); sigma 0 is left out (a
+    violation there is the verified state's own, see the fidelity table's ``pre``).
+
+    Returns:
+        sigma -> ``n``, ``violations``, ``fraction``, ``errors`` (error rows among the
+        violations), ``stages`` (stages with a violation at that sigma); only sigmas with a
+        violation.
+    """
+    out: dict = {}
+    for s in stages:
+        for sig, d in (per[s].get("joint_limits") or {}).items():
+            if float(sig) == 0.0:
+                continue
+            e = out.setdefault(sig, {"n": 0, "violations": 0, "errors": 0, "stages": []})
+            e["n"] += d["n"]
+            e["violations"] += d["violations"]
+            e["errors"] += d["errors"]
+            if d["violations"]:
+                e["stages"].append(s)
+    for e in out.values():
+        e["fraction"] = e["violations"] / e["n"] if e["n"] else float("nan")
+    return {k: v for k, v in sorted(out.items(), key=lambda kv: float(kv[0])) if v["violations"]}

@@ -8,29 +8,48 @@ Usage: ``python -m crest_train.audit.report <run dir>``. Reads ``rows.jsonl`` (e
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import sys
 from pathlib import Path
 
 from crest_train.audit.metrics import run_metrics
-from crest_train.audit.rows import read_rows
+from crest_train.audit.rows import identity_rows, read_rows, run_config_hash, write_atomic
 from crest_train.config import AuditConfig
+
+
+def _undefined(x) -> bool:
+    """None or NaN: a statistic the rows leave undefined."""
+    return x is None or (isinstance(x, float) and math.isnan(x))
 
 
 def _pct(d: dict | None) -> str:
     if not d or not d["n"]:
-        return "n/a"
+        return f"n/a (all {d['errors']} rows errored)" if d and d.get("errors") else "n/a"
     return f"{d['k']}/{d['n']} ({100 * d['rate']:.1f}%)"
 
 
 def _ci(d: dict) -> str:
     lo, hi = d["wilson"]
-    return "n/a" if math.isnan(lo) else f"[{100 * lo:.1f}, {100 * hi:.1f}]"
+    return "n/a" if _undefined(lo) else f"[{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
 def _signed(x: float | None) -> str:
-    return "—" if x is None else f"{x:+.3f}"
+    return "—" if x is None else "n/a" if _undefined(x) else f"{x:+.3f}"
+
+
+def _frac(x, fmt: str = ".1f") -> str:
+    """A fraction as a percentage, or n/a for None / NaN."""
+    return "n/a" if _undefined(x) else f"{100 * x:{fmt}}%"
+
+
+def _auc_cell(m: dict) -> str:
+    """A stage's AUC, ``n/a`` without the grid, ``n/a (<why>)`` where errors left it undefined."""
+    if "auc" not in m:
+        return "n/a"
+    why = (m.get("undefined") or {}).get("auc")
+    return f"n/a ({why})" if _undefined(m["auc"]) and why else _f(m["auc"])
 
 
 def clean_cell(m: dict) -> str:
@@ -38,6 +57,8 @@ def clean_cell(m: dict) -> str:
     v = m.get("clean_verdict")
     if not v:
         return "yes" if m.get("clean_held") else "no"
+    if v["held"] is None:
+        return f"n/a ({v.get('reason', 'undefined')})"
     if v["rule"] == "tol":
         return ("yes" if v["held"] else "no") + f" (|R_0 change| vs {100 * v['tol']:g} pts)"
     bound = f"bound {v['upper']:+.3f}"
@@ -63,10 +84,10 @@ def stage_table(metrics: dict) -> list[str]:
         m = per[s]
         cells = [s, _pct(m["official_start"]), str(m["states"])]
         cells += [_pct(m["r_sigma"].get(sig)) for sig in sigmas]
-        cells.append(f"{m['auc']:.3f}" if "auc" in m else "n/a")
+        cells.append(_auc_cell(m))
         gain = _signed(m.get("auc_gain_base"))
         ci = m.get("auc_gain_ci")
-        if ci and ci.get("n"):
+        if ci and ci.get("n") and not _undefined(ci.get("low")):
             gain += f" [{ci['low']:+.3f}, {ci['high']:+.3f}]"
         cells += [_signed(m.get("auc_gain_prev")), gain]
         cells.append("—" if s == stages[0] else clean_cell(m))
@@ -104,6 +125,8 @@ def _cost(info: dict, stage: str) -> str:
 def _gain_cell(d: dict | None) -> str:
     if not d or not d.get("n"):
         return "—"
+    if _undefined(d.get("estimate")) or _undefined(d.get("low")):
+        return "n/a"
     return f"{d['estimate']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
 
 
@@ -131,9 +154,9 @@ def intervention_table(metrics: dict, info: dict) -> list[str]:
         gap = m.get("gap_closed")
         cells = [r, f"`{s}`"] + [_pct(m["r_sigma"].get(x)) for x in dict.fromkeys(sig)]
         h = m.get("headline_gain") or {}
-        cells += [f"{m['auc']:.3f}" if "auc" in m else "n/a"]
+        cells += [_auc_cell(m)]
         cells += [_gain_cell(h) if h.get("kind") == "clean_conditioned" else "—", _gain_cell(ci)]
-        cells += [_gain_cell(ci.get("task_clustered")), "—" if gap is None else f"{gap:.0%}"]
+        cells += [_gain_cell(ci.get("task_clustered")), "—" if _undefined(gap) else f"{gap:.0%}"]
         cells += [_gain_cell(m.get("vs_twin"))]
         cells += ["—" if s == base else clean_cell(m)]
         cells.append(_cost(info, s))
@@ -160,7 +183,7 @@ def per_task_stage_table(metrics: dict) -> list[str]:
     gains = []
     for s in stages[1:]:
         tc = (metrics["per_stage"][s].get("auc_gain_ci") or {}).get("task_clustered")
-        if tc:
+        if tc and not _undefined(tc.get("estimate")):
             gains.append(
                 f"- `{s}`: AUC gain vs base {tc['estimate']:+.3f}, task-clustered 95% CI "
                 f"[{tc['low']:+.3f}, {tc['high']:+.3f}] ({len(pts)} tasks; tasks resampled, "
@@ -176,6 +199,8 @@ def _boot(d: dict | None) -> str:
 
 
 def _pp(d: dict) -> str:
+    if _undefined(d.get("estimate")):
+        return f"n/a ({d['reason']})" if d.get("reason") else "n/a"
     return f"{100 * d['estimate']:+.1f} pp {_boot(d)}"
 
 
@@ -192,8 +217,8 @@ def ci_table(metrics: dict, stage: str) -> list[str]:
         sc, b = m["scale"][sig], boot.get(sig, {})
         lines.append(
             f"| {sig} | {_pct(d)} | {_ci(d)} | {_boot(b.get('state_clustered'))} | "
-            f"{_boot(b.get('task_clustered'))} | {sc['mean_qpos_l2']:.4f} | "
-            f"{sc['mean_eef_shift']:.4f} | {d['errors']} |"
+            f"{_boot(b.get('task_clustered'))} | {_f(sc['mean_qpos_l2'], '.4f')} | "
+            f"{_f(sc['mean_eef_shift'], '.4f')} | {d['errors']} |"
         )
     n_tasks = len(m.get("per_task", {}).get("per_task", {}))
     if n_tasks == 1:
@@ -207,6 +232,9 @@ def deltas_table(metrics: dict, stage: str) -> list[str]:
     if not b:
         return []
     lines = ["| comparison | paired drop, 95% CI | unpaired |", "|---|---|---|"]
+    for sig, r in metrics["per_stage"][stage]["r_sigma"].items():
+        if not r["n"]:  # left out of every comparison below
+            lines.append(f"| any with R_{sig} | {_pct(r)} | — |")
     for key, d in b["adjacent"].items():
         lines.append(
             f"| R_{key.replace('->', ' - R_')} (state pairs) | {_pp(d['paired'])} | "
@@ -228,11 +256,15 @@ def deltas_table(metrics: dict, stage: str) -> list[str]:
 def bounds_table(metrics: dict, stage: str) -> list[str]:
     """Excluded-state bounds (CREST Table IV) over the full candidate denominator."""
     eb = metrics["per_stage"][stage].get("excluded_bounds")
-    if not eb:
+    if eb is None:
         return []
     lines = ["| sigma | conditional | excluded = fail | excluded = success |", "|---|---|---|---|"]
-    for sig, d in eb.items():
-        r = metrics["per_stage"][stage]["r_sigma"][sig]
+    for sig, r in metrics["per_stage"][stage]["r_sigma"].items():
+        d = eb.get(sig)
+        if d is None:
+            if not r["n"]:
+                lines.append(f"| {sig} | {_pct(r)} | n/a | n/a |")
+            continue
         n_cand = r["n"] + d["excluded"]
         lines.append(
             f"| {sig} | {_pct(r)} | {r['k']}/{n_cand} ({100 * d['pessimistic']:.1f}%) | "
@@ -249,8 +281,10 @@ def task_table(metrics: dict, stage: str) -> list[str]:
     lines = [f"| task | AUC[0, {pt['upper']:g}] | R_sigma by sigma |", "|---|---|---|"]
     for task in pt["ranking"]:
         d = pt["per_task"][task]
-        rates = ", ".join(f"{k}: {100 * v:.0f}%" for k, v in d["rates"].items())
-        lines.append(f"| {task} | {d['auc']:.3f} | {rates} |")
+        rates = ", ".join(f"{k}: {_frac(v, '.0f')}" for k, v in d["rates"].items())
+        auc = f"n/a ({d['undefined']})" if d.get("undefined") else _f(d["auc"])
+        errs = f" ({d['errors']} error rows)" if d.get("errors") else ""
+        lines.append(f"| {task} | {auc} | {rates or 'none'}{errs} |")
     return lines
 
 
@@ -328,7 +362,7 @@ def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
     m = metrics["per_stage"][s0]
     cand, valid = info.get("candidates"), info.get("valid")
     r0 = m["r_sigma"].get("0")
-    auc = f"{m['auc']:.3f}" if "auc" in m else "n/a"
+    auc = _auc_cell(m)
     rows = [
         ("Official-start success", _pct(m["official_start"]), "policy weak on nominal starts"),
         (
@@ -366,7 +400,7 @@ def diagnostic_panel(metrics: dict, info: dict) -> list[str]:
 
 def _f(x, fmt: str = ".3f") -> str:
     """A number, or n/a for None / NaN."""
-    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+    return "n/a" if _undefined(x) else format(x, fmt)
 
 
 def margin_scalars_table(metrics: dict) -> list[str]:
@@ -388,7 +422,7 @@ def margin_scalars_table(metrics: dict) -> list[str]:
         m = per[s]
         e = m.get("eef_auc")
         eef = "n/a" if not e else f"{e['auc']:.3f} over [0, {e['upper_x']:.4f}]"
-        cells = [s, _f(m.get("auc")), eef] + [_f(m["radii"].get(a), "g") for a in alphas]
+        cells = [s, _auc_cell(m), eef] + [_f(m["radii"].get(a), "g") for a in alphas]
         cells += [_signed(m["gaps"].get(x)) for x in sigmas]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
@@ -445,10 +479,13 @@ def retention_section(metrics: dict, stage: str) -> list[str]:
         r = "n/a (no per-task validity)" if v is None else _f(v["r"], "+.2f")
         if v is not None and v.get("reason"):
             r = f"n/a ({v['reason']})"
-        lines.append(
-            f"| {x} | {100 * d['state_weighted']:.1f}% | {100 * d['task_equal']:.1f}% | "
-            f"{100 * d['loto_low']:.1f}-{100 * d['loto_high']:.1f}% | {r} |"
-        )
+        loto = "n/a"
+        if not _undefined(d["loto_low"]):
+            loto = f"{100 * d['loto_low']:.1f}-{100 * d['loto_high']:.1f}%"
+        sw = _frac(d["state_weighted"])
+        if _undefined(d["state_weighted"]) and d.get("errors"):
+            sw = f"n/a (all {d['errors']} rows errored)"
+        lines.append(f"| {x} | {sw} | {_frac(d['task_equal'])} | {loto} | {r} |")
     lines += [
         "",
         "LOTO: the pooled rate with each task left out in turn; validity: the task's "
@@ -472,7 +509,11 @@ def fidelity_section(metrics: dict) -> list[str]:
     fid = metrics["per_stage"][stage].get("fidelity") if stage else None
     if not fid or not fid["per_sigma"]:
         missing = fid["missing"] if fid else 0
-        return [f"No rows carry the fidelity fields ({missing} rows without them)."]
+        errs = f"; {fid['errors']} error rows left out" if fid and fid["errors"] else ""
+        line = f"No ok rows carry the fidelity fields ({missing} rows without them{errs})."
+        if not errs:
+            line = f"No rows carry the fidelity fields ({missing} rows without them)."
+        return [line] + (_joint_limit_lines(metrics, stage) if stage else [])
     ps = fid["per_sigma"]
     sigmas = list(ps)
     head = ["quantity"] + [f"sigma {x} (n = {ps[x]['n']})" for x in sigmas]
@@ -503,7 +544,25 @@ def fidelity_section(metrics: dict) -> list[str]:
         )
     if fid["missing"]:
         lines.append(f"{fid['missing']} ok rows carry no fidelity fields and are left out.")
-    return lines
+    return lines + _joint_limit_lines(metrics, stage)
+
+
+def _joint_limit_lines(metrics: dict, stage: str) -> list[str]:
+    """The stage's joint-limit violations per sigma over every row, error rows included."""
+    jl = metrics["per_stage"][stage].get("joint_limits") or {}
+    cells = [
+        f"sigma {s}: {d['violations']}/{d['n']} ({100 * d['fraction']:.0f}%"
+        + (f", {d['errors']} errored" if d["errors"] else "")
+        + ")"
+        for s, d in jl.items()
+        if d["violations"]
+    ]
+    if not cells:
+        return []
+    return [
+        "",
+        "Rows with an arm joint past its limit, error rows included: " + "; ".join(cells) + ".",
+    ]
 
 
 def start_section(metrics: dict) -> list[str]:
@@ -569,15 +628,16 @@ def arm_seed_section(metrics: dict) -> list[str]:
     for r, k in order:
         m = arms[k]
         gaps = m["gap_closed"]
-        per = ", ".join("—" if g is None else f"{g:.0%}" for g in gaps["per_seed"])
-        gap = "—" if gaps["mean"] is None else f"{gaps['mean']:.0%} ({per})"
+        per = ", ".join("—" if _undefined(g) else f"{g:.0%}" for g in gaps["per_seed"])
+        gap = "—" if _undefined(gaps["mean"]) else f"{gaps['mean']:.0%} ({per})"
         wins = (m.get("vs_twin") or {}).get("wins")
         cells = [r, f"`{k}`", str(m["n_seeds"]), _seed_gain_cell(m["conditioned_base"])]
         cells += [_seed_gain_cell(m["gain_base"]), gap]
         cells += [_seed_gain_cell(m.get("conditioned_twin")), _seed_gain_cell(m.get("vs_twin"))]
         cells += [f"{wins['wins']}/{wins['n_seeds']}" if wins else "—"]
         c = m["clean"]
-        cells += [("yes" if c["held"] else "**no**") + f" ({c['held_seeds']}/{c['n_seeds']})"]
+        und = f", {c['undefined_seeds']} undefined" if c.get("undefined_seeds") else ""
+        cells += [("yes" if c["held"] else "**no**") + f" ({c['held_seeds']}/{c['n_seeds']}{und})"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
@@ -592,6 +652,42 @@ def arm_seed_section(metrics: dict) -> list[str]:
     return lines
 
 
+def joint_limit_warnings(metrics: dict) -> list[str]:
+    """One warning line per perturbed sigma whose rows pushed an arm joint past its limit."""
+    out = []
+    for sig, d in (metrics.get("joint_limits") or {}).items():
+        errs = f" ({d['errors']} of them errored)" if d["errors"] else ""
+        where = f"{len(d['stages'])} stage(s)" if len(d["stages"]) > 1 else f"`{d['stages'][0]}`"
+        out.append(
+            f"> **Warning: sigma {sig}: {d['violations']}/{d['n']} rows pushed an arm joint past "
+            f"its limit{errs}; its R_sigma measures an infeasible state** (crest rows of "
+            f"{where}; `joint_limit_violations` > 0 after the perturbation)."
+        )
+    return out
+
+
+def errors_section(metrics: dict) -> list[str]:
+    """The run's error rows, grouped by stage, kind and sigma, with their commonest reason."""
+    er = metrics.get("error_rows") or {}
+    if not er.get("n"):
+        return []
+    lines = [
+        f"{er['n']} of {er['n_rows']} rows are errors: left out of every rate and counted; a "
+        "statistic with no ok row left is n/a here and null in metrics.json.",
+        "",
+        "| stage | kind | sigma | errors / rows | commonest reason | distinct reasons |",
+        "|---|---|---|---|---|---|",
+    ]
+    for g in er["groups"]:
+        msg = g["message"].replace("|", "\\|").replace("\n", " ")
+        msg = msg if len(msg) <= 160 else msg[:157] + "..."
+        lines.append(
+            f"| {g['stage']} | {g['kind']} | {g['sigma']} | {g['errors']}/{g['rows']} | "
+            f"{msg} | {g['messages']} |"
+        )
+    return lines
+
+
 def render_markdown(metrics: dict, info: dict) -> str:
     """The whole report.md."""
     out = ["# crest_train report", ""]
@@ -602,7 +698,11 @@ def render_markdown(metrics: dict, info: dict) -> str:
     for key in ("candidates", "valid", "zero_terminal", "verified", "train_verified"):
         if key in info:
             out.append(f"- {key.replace('_', ' ')}: {info[key]}")
-    out += ["", "## Stages", ""] + stage_table(metrics)
+    errors = errors_section(metrics)
+    if errors:
+        out += ["", "## Errors", ""] + errors
+    warn = joint_limit_warnings(metrics)
+    out += ["", "## Stages", ""] + (warn + [""] if warn else []) + stage_table(metrics)
     out += ["", "Gain CI: paired bootstrap over matched states (10,000 draws, percentile)."]
     out += ["", "R_sigma pools the noise seeds: n = states x seeds for sigma > 0.", ""]
     out += [
@@ -672,7 +772,12 @@ def render_markdown(metrics: dict, info: dict) -> str:
     out += ["## Perturbation fidelity audit (Table XV, base stage)", ""]
     out += fidelity_section(metrics) + [""]
     for s in metrics["stages"]:
-        out += [f"## Stage `{s}`", ""] + ci_table(metrics, s) + [""]
+        out += [f"## Stage `{s}`", ""]
+        und = metrics["per_stage"][s].get("undefined")
+        if und:
+            what = "; ".join(f"{k} ({v})" for k, v in und.items())
+            out += [f"Undefined (null in metrics.json), error rows left nothing: {what}.", ""]
+        out += ci_table(metrics, s) + [""]
         for title, table in (
             ("Paired deltas", deltas_table(metrics, s)),
             ("Per-seed recovery groups (Table V)", seed_group_table(metrics, s)),
@@ -712,6 +817,7 @@ def plot_r_sigma(metrics: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for s in metrics["stages"]:
         rs = metrics["per_stage"][s]["r_sigma"]
+        rs = {k: v for k, v in rs.items() if math.isfinite(float(k))}  # sigma inf: no point
         xs = [float(k) for k in rs]
         ys = [rs[k]["rate"] for k in rs]
         lo = [rs[k]["wilson"][0] for k in rs]
@@ -725,7 +831,7 @@ def plot_r_sigma(metrics: dict, path: Path) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_fig(fig, path)
     plt.close(fig)
 
 
@@ -741,7 +847,7 @@ def _pyplot():
 def plot_stages(metrics: dict, path: Path) -> None:
     """AUC per stage with the paired gain interval shifted onto the base AUC."""
     plt = _pyplot()
-    stages = [s for s in metrics["stages"] if "auc" in metrics["per_stage"][s]]
+    stages = [s for s in metrics["stages"] if not _undefined(metrics["per_stage"][s].get("auc"))]
     fig, ax = plt.subplots(figsize=(max(3.5, 1.2 * len(stages) + 2), 3.4))
     aucs = [metrics["per_stage"][s]["auc"] for s in stages]
     base = aucs[0] if aucs else 0.0
@@ -758,7 +864,7 @@ def plot_stages(metrics: dict, path: Path) -> None:
     ax.set_ylabel(f"AUC over [0, {metrics['auc_upper']:g}]")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_fig(fig, path)
     plt.close(fig)
 
 
@@ -772,13 +878,15 @@ def plot_per_task(metrics: dict, path: Path) -> None:
     for i, s in enumerate(stages):
         pt = metrics["per_stage"][s]["per_task"]["per_task"]
         xs = [j + i * width for j in range(len(tasks))]
-        ax.bar(xs, [pt.get(t, {}).get("auc", 0.0) for t in tasks], width, label=s)
+        ys = [pt.get(t, {}).get("auc", 0.0) for t in tasks]
+        ax.bar(xs, [0.0 if _undefined(y) else y for y in ys], width, label=s)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], tasks)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("AUC over the full grid")
-    ax.legend()
+    if stages:
+        ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_fig(fig, path)
     plt.close(fig)
 
 
@@ -908,15 +1016,38 @@ def per_task_validity(info: dict) -> dict[str, float] | None:
     return out or None
 
 
-def build_report(run_dir: str | Path) -> dict:
-    """Rebuild report.md, metrics.json and the plots of a run from its rows; returns metrics."""
+def json_ready(x):
+    """``x`` with every NaN / inf float as None: strict JSON, undefined statistics as null."""
+    if isinstance(x, dict):
+        return {k: json_ready(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [json_ready(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _save_fig(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=120, format="png")
+    write_atomic(path, buf.getvalue())
+
+
+def build_report(run_dir: str | Path, n_boot: int = 10_000) -> dict:
+    """Rebuild report.md, metrics.json and the plots of a run from its rows; returns metrics.
+
+    Error rows never stop it: they are counted (``error_rows``, each stage's ``errors``) and
+    what they leave undefined is NaN in the returned metrics and null in ``metrics.json``
+    (strict JSON). Each file is written atomically (:func:`write_atomic`). ``n_boot``:
+    bootstrap draws per interval.
+    """
     run_dir = Path(run_dir)
     rows_path = run_dir / "rows.jsonl"
     if not rows_path.exists():
         raise FileNotFoundError(f"{rows_path}: no rows to report on")
     info_path = run_dir / "run_info.json"
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
-    rows = read_rows(rows_path)
+    rows = identity_rows(read_rows(rows_path), run_config_hash(run_dir))
     stages = info.get("stages") or sorted(
         {r["stage"] for r in rows if r["kind"] != "oracle_suffix"}
     )
@@ -933,13 +1064,15 @@ def build_report(run_dir: str | Path) -> dict:
         clean_margin=audit_value(run_dir, info, "clean_margin"),
         train_seeds=info.get("train_seeds"),
         twins=info.get("twins"),
+        n_boot=n_boot,
     )
     metrics["wall_time_s"] = info.get("wall_time_s")
     for s, b in info.get("budgets", {}).items():  # env steps / labels / grad steps per stage
         if s in metrics["per_stage"]:
             metrics["per_stage"][s]["budget"] = b["budget"]
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    (run_dir / "report.md").write_text(render_markdown(metrics, info))
+    text = json.dumps(json_ready(metrics), indent=2, sort_keys=True, allow_nan=False)
+    write_atomic(run_dir / "metrics.json", text)
+    write_atomic(run_dir / "report.md", render_markdown(metrics, info))
     plot_r_sigma(metrics, run_dir / "r_sigma.png")
     plot_stages(metrics, run_dir / "stages.png")
     plot_per_task(metrics, run_dir / "per_task_auc.png")

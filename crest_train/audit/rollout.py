@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 from crest_train.envs.base import Observation, SimEnv, SimState
 from crest_train.envs.cameras import IMAGE_KEY_PREFIX
 from crest_train.policies.base import Policy
+from crest_train.policies.remote import ServerUnavailable
 from crest_train.states.perturbations import PERTURBATIONS
 
 log = logging.getLogger(__name__)
@@ -349,7 +350,9 @@ def run_batch(
 
     Outcome: the job's key and meta, plus ``success`` (bool, predicate fired before the
     horizon), ``steps`` (int), ``status`` (``ok`` / ``error``), ``error`` (str), ``noise_seed``,
-    ``horizon`` and the perturbation's measurements.
+    ``horizon`` and the perturbation's measurements. When the policy's server is unreachable
+    (``policies.remote.ServerUnavailable``) the batch ends there: its unfinished rollouts are
+    error rows with ``transient=True``, which a rerun redoes (``audit.rows``).
 
     Raises:
         ValueError: more jobs than envs, an unknown ``render``, or a ``needs_images()`` of
@@ -381,7 +384,13 @@ def run_batch(
         batch = stack_obs([_fill_images(o if o is not None else template, zeros) for o in obs])
         if hasattr(policy, "set_active"):  # remote policies: no requests for ended episodes
             policy.set_active([alive[i] and t < jobs[i].horizon for i in range(n)])
-        actions = policy.act(batch)
+        try:
+            actions = policy.act(batch)
+        except ServerUnavailable as exc:  # the server failed, not the rollouts: redone on resume
+            for i in range(n):
+                if alive[i] and t < jobs[i].horizon:
+                    outs[i].update(status="error", error=f"step {t}: {exc}", transient=True)
+            break
         idx = []
         for i in range(n):
             if not alive[i] or t >= jobs[i].horizon:

@@ -15,6 +15,7 @@ the base (Tango's score bound) is within ``audit.clean_margin``, or its R_0 did 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -62,10 +63,16 @@ def clean_verdict(evidence: dict | None, r0: float, b0: float, margin: float, to
         ``held``, ``rule`` (``"margin"`` or ``"tol"``), ``margin``; with the margin rule also
         ``upper`` (the bound), ``drop`` (point estimate; negative = a rise), ``n``, ``n_drop``,
         ``n_rise`` and ``min_states`` (the n below which an unchanged stage's bound exceeds
-        the margin: there it holds only because nothing fell).
+        the margin: there it holds only because nothing fell). With no paired evidence and
+        ``r0`` or ``b0`` NaN (every clean row of the stage or the base errored) ``held`` is
+        None (undefined) and ``reason`` says which.
     """
     d = (evidence or {}).get("drop")
     if d is None:
+        if math.isnan(r0) or math.isnan(b0):
+            which = "the base's" if math.isnan(b0) else "the stage's"
+            reason = f"{which} R_0 is undefined (every clean row errored)"
+            return {"held": None, "rule": "tol", "tol": tol, "reason": reason}
         return {"held": bool(abs(r0 - b0) <= tol + 1e-12), "rule": "tol", "tol": tol}
     out = {"held": clean_held(d["upper"], margin, drop=d["drop"]), "rule": "margin"}
     out |= {"margin": margin, "upper": d["upper"], "drop": d["drop"], "n": d["n"]}
@@ -146,10 +153,11 @@ def arm_seed_metrics(
 
     Returns:
         Chain key -> ``stages`` (seed order), ``n_seeds``, ``gain_base`` and
-        ``conditioned_base`` (:func:`seed_gain`), ``gap_closed`` (``mean``, ``per_seed``),
-        ``clean`` (``held``: every seed held; ``held_seeds``, ``n_seeds``), and with a twin
-        chain ``twin``, ``vs_twin``, ``conditioned_twin`` (``wins`` in each: the seed-level
-        count of seeds the arm beats its twin).
+        ``conditioned_base`` (:func:`seed_gain`), ``gap_closed`` (``mean``, None unless every
+        seed's is defined; ``per_seed``), ``clean`` (``held``: every seed held; ``held_seeds``,
+        ``n_seeds``; ``undefined_seeds``, when some seed's verdict is undefined), and with a
+        twin chain ``twin``, ``vs_twin``, ``conditioned_twin`` (``wins`` in each: the
+        seed-level count of seeds the arm beats its twin).
     """
     chains = seed_chains(stages, train_seeds)
     base = crest[stages[0]]
@@ -161,10 +169,15 @@ def arm_seed_metrics(
         m["gain_base"] = seed_gain(rows, base, upper, n_boot)
         m["conditioned_base"] = seed_gain(rows, base, upper, n_boot, clean_only=True)
         gaps = [per[s].get("gap_closed") for s in names]
-        ok = [g for g in gaps if g is not None]
-        m["gap_closed"] = {"mean": float(np.mean(ok)) if ok else None, "per_seed": gaps}
-        held = [bool((per[s].get("clean_verdict") or {}).get("held")) for s in names]
+        gaps = [None if g is None or math.isnan(g) else g for g in gaps]  # NaN: undefined
+        ok = [g for g in gaps if g is not None]  # one seed undefined: the mean is undefined
+        mean = float(np.mean(ok)) if ok and len(ok) == len(gaps) else None
+        m["gap_closed"] = {"mean": mean, "per_seed": gaps}
+        verdicts = [(per[s].get("clean_verdict") or {}).get("held") for s in names]
+        held = [bool(v) for v in verdicts]
         m["clean"] = {"held": all(held), "held_seeds": sum(held), "n_seeds": len(held)}
+        if any(v is None for v in verdicts):  # a seed's R_0 (or the base's) all errored
+            m["clean"]["undefined_seeds"] = sum(v is None for v in verdicts)
         twin = (twins or {}).get(key, key + TWIN)
         if twin in chains:
             trows = _tagged(crest, chains[twin])
@@ -178,7 +191,8 @@ def arm_seed_metrics(
 def _headline(m: dict) -> float:
     c = m.get("conditioned_base") or {}
     g = c if "estimate" in c else (m.get("gain_base") or {})
-    return float(g.get("estimate", float("-inf")))
+    x = float(g.get("estimate", float("-inf")))
+    return float("-inf") if math.isnan(x) else x
 
 
 def rank_arms(arms: dict) -> dict:

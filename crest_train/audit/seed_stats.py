@@ -71,27 +71,31 @@ def _aucs(sigmas: np.ndarray, rates: np.ndarray, upper: float) -> np.ndarray:
 def _state_rates(rows: Sequence[dict]) -> tuple[dict[str, dict[float, float]], dict[str, str]]:
     """Per state, sigma -> mean success over its ok rows, and its task.
 
-    States with an error row are left out (as ``metrics.state_aucs``).
+    A (state, sigma) with an error row has no rate (its other seeds' rows are dropped too),
+    so :func:`paired_state_curves` leaves the state out wherever that sigma is on the grid;
+    a sigma whose rows all errored drops off the grid instead of taking every state with it.
     """
     per: dict = defaultdict(lambda: defaultdict(list))
     tasks, bad = {}, set()
     for r in rows:
         sid = str(r["state_id"])
         if r.get("status", "ok") != "ok":
-            bad.add(sid)
+            bad.add((sid, float(r["sigma"])))
             continue
         per[sid][float(r["sigma"])].append(float(bool(r["success"])))
         tasks[sid] = row_task(r)
-    rates = {s: {g: float(np.mean(v)) for g, v in d.items()} for s, d in per.items()}
-    return {s: d for s, d in rates.items() if s not in bad}, tasks
+    rates = {
+        s: {g: float(np.mean(v)) for g, v in d.items() if (s, g) not in bad} for s, d in per.items()
+    }
+    return rates, tasks
 
 
 def paired_state_curves(rows_a: Sequence[dict], rows_b: Sequence[dict]) -> dict:
     """Per-state R_sigma of two policies on their common states and common sigma grid.
 
-    The grid is every sigma both sides were run at; a state is kept when both sides have ok
-    rows at every grid sigma and no error row. States are sorted by id, so the result does not
-    depend on row order.
+    The grid is every sigma at which both sides have an error-free (state, sigma); a state is
+    kept when both sides have ok rows and no error row at every grid sigma. States are sorted
+    by id, so the result does not depend on row order.
 
     Args:
         rows_a: crest rows of the first policy (e.g. the arm), one training run.
@@ -142,7 +146,8 @@ def seed_state_gains(
 
     With ``clean_only`` each seed keeps instead the states both sides solve from the clean state
     (sigma-0 rate 1 on both: the clean-conditioned gain, recovery alone), which differ from seed
-    to seed, so bootstrap them with ``design="nested"``.
+    to seed, so bootstrap them with ``design="nested"``. A seed that keeps no state (none solved
+    clean, or every row errored) is never dropped from the mean: that raises.
 
     Args:
         rows_arm: crest rows of the arm, all its training seeds.
@@ -173,6 +178,12 @@ def seed_state_gains(
             keep = (c["a"][:, clean] == 1.0) & (c["b"][:, clean] == 1.0)
         cells = zip(c["tasks"][keep].tolist(), gain[keep].tolist(), strict=True)
         per[s] = dict(zip(c["states"][keep].tolist(), cells, strict=True))
+    empty = [s for s in per if not per[s]]
+    if clean_only and empty and len(empty) < len(per):  # a seed left out would bias the mean
+        raise ValueError(
+            f"{fn}: train_seed {', '.join(map(str, empty))}: no state is solved clean by both "
+            "sides (or every row errored), so the mean over seeds is undefined"
+        )
     if clean_only:
         keys = [(s, st) for s in per for st in sorted(per[s])]
         common = sorted({st for _, st in keys})

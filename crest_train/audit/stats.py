@@ -90,19 +90,25 @@ def small_disturbance_auc(
 def recovery_radius(sigmas: Sequence[float], rates: Sequence[float], alpha: float = 0.8) -> float:
     """Grid-estimated recovery radius: the largest sigma with R_sigma >= alpha * R_0.
 
+    An undefined rate (NaN: every rollout at that sigma errored) never qualifies, so the
+    radius is taken over the defined points; with R_0 undefined the radius is undefined.
+
     Args:
         sigmas: grid including 0.
-        rates: R_sigma, fractions.
+        rates: R_sigma, fractions (NaN where undefined).
         alpha: fraction of the clean rate that still counts as recovered.
 
     Returns:
-        The largest qualifying sigma (0.0 if only the clean point qualifies).
+        The largest qualifying sigma (0.0 if only the clean point qualifies); NaN when R_0 is
+        NaN.
     """
     s, r = _sorted_curve(sigmas, rates)
     if not np.any(s == 0.0):
         raise ValueError(f"recovery_radius: the sigma grid {s.tolist()} must contain 0")
     r0 = float(r[s == 0.0][0])
-    ok = s[r >= alpha * r0 - 1e-12]
+    if math.isnan(r0):
+        return float("nan")
+    ok = s[r >= alpha * r0 - 1e-12]  # NaN compares False: an undefined point never qualifies
     return float(ok.max())
 
 

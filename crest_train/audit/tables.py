@@ -122,7 +122,11 @@ def per_task_auc(rows: Sequence[dict], upper: float | None = 0.03, top: int = 3)
     """Per-task normalised AUC of R_sigma with a fragile/robust ranking (Table IX).
 
     Rates per (task, sigma) pool the noise seeds. The paper's Table IX ranks by the AUC over
-    the full grid: pass ``upper=None`` for the largest sigma of the grid.
+    the full grid: pass ``upper=None`` for the largest sigma of the grid (every sigma run,
+    error rows included, so a sigma whose rows all errored still ends the grid).
+
+    A task's AUC is undefined (NaN, with ``undefined`` saying why) when one of its grid points
+    in [0, upper] has no ok row (all errored, or never run); such tasks rank last.
 
     Args:
         rows: crest rows of one stage and family, all sigmas (the grid must contain 0).
@@ -130,22 +134,32 @@ def per_task_auc(rows: Sequence[dict], upper: float | None = 0.03, top: int = 3)
         top: how many tasks to list as fragile and as robust.
 
     Returns:
-        ``per_task`` (task -> ``auc``, ``rates`` sigma -> fraction), ``ranking`` (tasks, most
-        fragile first; ties by name), ``fragile``, ``robust`` (most robust first), ``upper``,
-        ``errors``.
+        ``per_task`` (task -> ``auc``, ``rates`` sigma -> fraction, ``errors`` and, when the
+        AUC is NaN, ``undefined``), ``ranking`` (tasks, most fragile first; ties by name;
+        undefined last), ``fragile``, ``robust`` (most robust first), ``upper``, ``errors``.
     """
     ok, errors = split_errors(rows)
-    grid = sorted({_sigma(r) for r in ok})
-    if not grid:
+    if not ok:
         raise ValueError("per_task_auc: no ok rows")
+    grid = sorted({_sigma(r) for r in rows})
     hi = grid[-1] if upper is None else upper
     per_task = {}
-    for task, rs in sorted(_by(ok, row_task).items()):
-        rates = {s: _count(g)["rate"] for s, g in sorted(_by(rs, _sigma).items())}
-        auc = small_disturbance_auc(list(rates), list(rates.values()), upper=hi)
-        per_task[task] = {"auc": auc, "rates": rates}
-    ranking = sorted(per_task, key=lambda t: (per_task[t]["auc"], t))
-    robust = sorted(per_task, key=lambda t: (-per_task[t]["auc"], t))
+    for task, rs in sorted(_by(rows, row_task).items()):
+        mine, err = split_errors(rs)
+        rates = {s: _count(g)["rate"] for s, g in sorted(_by(mine, _sigma).items())}
+        need = sorted({0.0, hi} | {s for s in grid if s <= hi})
+        gone = [s for s in need if not any(math.isclose(s, x, abs_tol=1e-12) for x in rates)]
+        entry: dict = {"rates": rates, "errors": err}
+        if gone:
+            entry["auc"] = float("nan")
+            entry["undefined"] = "no ok row at sigma " + ", ".join(f"{s:g}" for s in gone)
+        else:
+            entry["auc"] = small_disturbance_auc(list(rates), list(rates.values()), upper=hi)
+        per_task[task] = entry
+    defined = [t for t in per_task if not math.isnan(per_task[t]["auc"])]
+    rest = [t for t in per_task if t not in defined]
+    ranking = sorted(defined, key=lambda t: (per_task[t]["auc"], t)) + rest
+    robust = sorted(defined, key=lambda t: (-per_task[t]["auc"], t)) + rest
     return {
         "per_task": per_task,
         "ranking": ranking,
@@ -322,6 +336,16 @@ def retention_table(rows: Sequence[dict], per_task_validity: Mapping | None = No
     return out
 
 
+_NO_PAIRS = {
+    "estimate": float("nan"),
+    "low": float("nan"),
+    "high": float("nan"),
+    "n": 0,
+    "reason": "no state has ok rows at both sigmas",
+}
+"""A paired delta with no pair (every state errored on one side): undefined."""
+
+
 def bootstrap_table(
     rows: Sequence[dict], n_boot: int = 10_000, confidence: float = 0.95, seed: int = 0
 ) -> dict:
@@ -363,15 +387,15 @@ def bootstrap_table(
     adjacent = {}
     for s0, s1 in zip(sig[:-1], sig[1:], strict=True):
         p = paired_outcome_arrays(rows, s0, s1)
-        adjacent[f"{s0:g}->{s1:g}"] = {
-            "paired": paired_bootstrap_diff(p["a"], p["b"], **kw),
-            "unpaired": p["unpaired"],
-        }
+        paired = paired_bootstrap_diff(p["a"], p["b"], **kw) if p["a"].size else _NO_PAIRS
+        adjacent[f"{s0:g}->{s1:g}"] = {"paired": paired, "unpaired": p["unpaired"]}
     from_clean = {}
     for s1 in sig[1:] if sig and sig[0] == 0.0 else []:
         p = paired_outcome_arrays(rows, 0.0, s1)
         from_clean[f"0->{s1:g}"] = {
             st: task_clustered_paired_diff(p["a"], p["b"], p["tasks"], statistic=st, **kw)
+            if p["a"].size
+            else _NO_PAIRS
             for st in ("task_equal", "pooled")
         } | {"unpaired": p["unpaired"]}
     return {
@@ -481,6 +505,39 @@ def fidelity_table(rows: Sequence[dict], tol: float = FIDELITY_CHANGE_TOL) -> di
     return {"per_sigma": per_sigma, "pre": pre, "missing": len(ok) - len(have), "errors": errors}
 
 
+def joint_limit_flags(rows: Sequence[dict]) -> dict:
+    """Per sigma: the rows whose perturbation left an arm joint outside its range (issue 19).
+
+    Counts every row carrying ``joint_limit_violations``, error rows included (a perturbation
+    that pushes a joint far past its range often makes the simulation unstable, so its rows
+    are errors; the perturbation still happened). At sigma 0 a violation is the verified state
+    itself, not a perturbation.
+
+    Args:
+        rows: crest rows of one stage and family, all sigmas.
+
+    Returns:
+        sigma -> ``n`` (rows carrying the field), ``violations`` (rows with >= 1 arm joint
+        outside its range after the perturbation), ``fraction`` (violations / n, a fraction),
+        ``errors`` (error rows among the violations), ``min_margin`` (rad, the smallest
+        ``joint_limit_margin`` of the rows, NaN without it); sigmas without the field are left
+        out.
+    """
+    out = {}
+    have = [r for r in rows if r.get("joint_limit_violations") is not None]
+    for sigma, rs in sorted(_by(have, _sigma).items()):
+        bad = [r for r in rs if int(r["joint_limit_violations"]) > 0]
+        margins = [float(r["joint_limit_margin"]) for r in rs if "joint_limit_margin" in r]
+        out[sigma] = {
+            "n": len(rs),
+            "violations": len(bad),
+            "fraction": len(bad) / len(rs),
+            "errors": sum(r.get("status", "ok") != "ok" for r in bad),
+            "min_margin": float(min(margins)) if margins else float("nan"),
+        }
+    return out
+
+
 def measured_axis_auc(points: Mapping[float, tuple[float, float]], upper: float) -> dict:
     """Normalised trapezoid of R over a measured displacement axis (§VI-B "measured EEF").
 
@@ -556,10 +613,16 @@ def start_auc(rows: Sequence[dict], upper: float = 0.03) -> dict:
     rates = {s: _count(rs) for s, rs in sorted(_by(ok, _sigma).items())}
     out: dict = {"rates": rates, "auc": None, "upper": None, "per_task": {}, "errors": errors}
     grid = list(rates)
+    run = _by(rows, _sigma)
     if 0.0 not in rates or len(grid) < 2:
         out["reason"] = "no perturbed official starts (audit.start_sigmas is empty)"
+        if any(s > 0.0 for s in run):
+            n = sum(len(rs) for s, rs in run.items() if s > 0.0)
+            out["reason"] = f"all {n} perturbed official starts errored"
         if 0.0 not in rates:
             out["reason"] = "no unperturbed official starts"
+            if 0.0 in run:
+                out["reason"] = f"all {len(run[0.0])} unperturbed official starts errored"
         return out
     hi = upper if any(math.isclose(s, upper, abs_tol=1e-12) for s in grid) else grid[-1]
     out["upper"] = hi

@@ -105,8 +105,12 @@ def cache_path(task: str, n: int, seed: int, cache_dir: Path | None = None) -> P
     return cache_dir / f"{stem}_n{n}_seed{seed}_v{version}_{code_hash(task)}.hdf5"
 
 
-def check_demo_file(path: Path, n: int) -> str | None:
-    """Why ``path`` is not a complete cache file of ``n`` demos, or None if it is."""
+def check_demo_file(path: Path, n: int | None) -> str | None:
+    """Why ``path`` is not a complete demo file of ``n`` demos (None: any count), or None.
+
+    Complete: it opens as HDF5, has ``data`` with ``env_args`` and each ``demo_*`` group has
+    ``actions`` and ``states``; what a write killed before its rename would lack.
+    """
     try:
         with h5py.File(path, "r") as f:
             if "data" not in f:
@@ -115,7 +119,7 @@ def check_demo_file(path: Path, n: int) -> str | None:
             if "env_args" not in data.attrs:
                 return "no env_args"
             names = [k for k in data if k.startswith("demo_")]
-            if len(names) != n:
+            if n is not None and len(names) != n:
                 return f"{len(names)} demos, expected {n}"
             for name in names:
                 if "actions" not in data[name] or "states" not in data[name]:

@@ -24,7 +24,9 @@ in the file attribute ``key`` the JSON of the caller's ``key`` (cameras, image s
 flags, ...), the demos' names, lengths and a digest of their states, actions and model, and the
 renderer (``MUJOCO_GL``, MuJoCo's version). It is reused only when that JSON matches exactly;
 otherwise the images are rendered again and the file replaced. The file is written under a
-hidden temporary name and renamed into place, so a killed run never leaves a half file.
+hidden temporary name and renamed into place, so a killed run never leaves a half file; a file
+that does not open (a copy cut short, a disk filled) is a miss, and the temporary files of
+killed writers are removed by the next write (``drop_dead_partials``).
 """
 
 from __future__ import annotations
@@ -234,6 +236,7 @@ def write_cached_images(path: str | Path, demos: Sequence[Demo], key: dict) -> P
                 f"demo images cache: demo {d.name!r} has image keys {k}, expected {keys[0]}"
             )
     path.parent.mkdir(parents=True, exist_ok=True)
+    drop_dead_partials(path)
     tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
     try:
         with h5py.File(tmp, "w") as f:
@@ -251,6 +254,32 @@ def write_cached_images(path: str | Path, demos: Sequence[Demo], key: dict) -> P
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def drop_dead_partials(path: str | Path) -> list[Path]:
+    """Remove the temporary files that killed writers of ``path`` left; returns them.
+
+    A writer's temporary file is ``.<name>.partial-<pid>``; one whose process is gone is
+    removed, a live writer's is kept.
+    """
+    path = Path(path)
+    removed = []
+    for tmp in path.parent.glob(f".{path.name}.partial-*"):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def demo_images_cached(

@@ -16,10 +16,32 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
+
+import numpy as np
 
 from crest_train.config import DemoConfig
 from crest_train.errors import InputError
+
+
+def _drop_partial(path: Path) -> None:
+    """Remove what a killed write of our demo file ``path`` may have left, so it is rebuilt.
+
+    The temporary files of a write (``<name>.partial``, ``<name>.tmp``) and a ``path`` that
+    does not open or lacks what a complete write has (``cache.check_demo_file``; a warning
+    names it). A complete file is kept whatever its demo count (``prepare_demos`` checks it).
+    """
+    from crest_train.datasets.cache import check_demo_file
+
+    for leftover in (path.with_name(path.name + ".partial"), path.with_name(path.name + ".tmp")):
+        leftover.unlink(missing_ok=True)
+    if path.exists():
+        problem = check_demo_file(path, None)
+        if problem is not None:
+            msg = f"{path}: partial or corrupt demo file ({problem}); rebuilding it"
+            warnings.warn(msg, stacklevel=3)
+            path.unlink()
 
 
 def _generate_into(
@@ -40,7 +62,7 @@ def _generate_into(
             return make_varied_expert(task, s)
 
     if d.cache and not d.variation and not horizon:  # the cache holds default-horizon demos
-        tmp = path.with_suffix(".hdf5.partial")
+        tmp = path.with_name(path.name + ".partial")
         shutil.copyfile(cached_demos(task, n, d.seed, progress=progress), tmp)
         tmp.replace(path)  # atomic: a killed copy never leaves a half demo file
         return
@@ -85,19 +107,22 @@ def prepare_demos(
             records another task or an env this install cannot build (unknown env name,
             robot or controller type; a ``model_file`` that does not load), holds fewer
             (kept) demos than ``n_train + n_audit``, an empty demo or actions of the wrong
-            dimension.
+            dimension, lacks a dataset we read or holds a NaN / inf (``check_demo_arrays``:
+            all before any replay or rollout).
     """
     n = d.n_train + d.n_audit
     if d.path:
         path = Path(d.path)
     else:
         path = task_dir / "demos.hdf5"
+        _drop_partial(path)
         if not path.exists():
             _generate_into(d, task, horizon, make_env, path, progress)
     if d.path:  # the file's env and task are checked before any env is built
-        file_task = _file_task(path)[0]
+        file_task, libero = _file_task(path)
         if file_task != task:
             raise InputError(f"{path}: demos of task '{file_task}', but task.name is '{task}'")
+        check_demo_arrays(path, libero)  # before the file's env is built (action dim: later)
     demos, n_read = _read_replayed(path, task, make_env, task_dir if d.path else None, replay)
     if len(demos) < n or (not d.path and len(demos) != n):
         excluded = f" ({n_read - len(demos)} of {n_read} excluded: replay fails)"
@@ -139,7 +164,12 @@ def read_checked_demos(path: Path, task: str, action_dim: int, env=None) -> list
 
     A robomimic file (ours) is read as it is; a LIBERO-format file (LIBERO's datasets,
     ``export_libero``'s) is replayed in ``env``, an env of the task, to get our observations
-    (``datasets.libero_hdf5``).
+    (``datasets.libero_hdf5``). Before anything is read or replayed, the file's datasets are
+    checked (``check_demo_arrays``: required groups and datasets, finite values).
+
+    Raises:
+        InputError: the file is unreadable, records another task or env, or a demo lacks a
+            dataset, holds a NaN / inf, is empty or has actions of the wrong dimension.
     """
     from crest_train.datasets.libero_hdf5 import read_libero_demos
     from crest_train.datasets.robomimic_hdf5 import read_demos
@@ -150,19 +180,142 @@ def read_checked_demos(path: Path, task: str, action_dim: int, env=None) -> list
 
     try:
         file_task, libero = _file_task(path)
-        demos = [] if libero else read_demos(path)
     except (OSError, KeyError, ValueError) as exc:
         raise fail(exc) from None
     if file_task != task:
         raise InputError(f"{path}: demos of task '{file_task}', but task.name is '{task}'")
-    if libero:
-        try:
-            demos = read_libero_demos(path, env)
-        except (OSError, KeyError, ValueError) as exc:
-            raise fail(exc) from None
+    try:
+        check_demo_arrays(path, libero, action_dim)
+        demos = read_libero_demos(path, env) if libero else read_demos(path)
+    except (OSError, KeyError, ValueError) as exc:
+        raise fail(exc) from None
     for demo in demos:
         _check_demo(path, demo, action_dim)
     return demos
+
+
+OUR_OBS = ("observation.state", "observation.environment_state")
+"""The observations every demo of ours carries (``envs.base.STATE_KEY``, ``ENV_STATE_KEY``)."""
+
+_BLOCK_ROWS = 4096
+"""Rows of a dataset read at a time by the finiteness scan."""
+
+
+def check_demo_arrays(
+    path: str | Path, libero: bool | None = None, action_dim: int | None = None
+) -> None:
+    """Every demo of a demo file has what our readers need, and all of it is finite.
+
+    Checked straight from the HDF5 file, before any demo is read or replayed: each
+    ``data/<demo>`` is a group with a non-empty ``actions`` dataset, (T, ``action_dim``) when
+    given, and a ``states`` dataset (a LIBERO-format demo may do without ``states`` when it
+    has an ``init_state`` attr or an ``init_snapshot``), both numeric (real); in robomimic
+    layout, ``states`` and every float ``obs/<key>`` have as many rows as ``actions``; a
+    robomimic-layout demo that is not replayed (it has an ``init_snapshot``: ours) or that
+    carries one of our observations has both ``obs/observation.state`` and
+    ``obs/observation.environment_state``. Every float
+    value of ``actions``, ``states``, ``obs/*``, ``init_snapshot/{flat, mujoco}`` and the
+    ``init_state`` attr is finite (integer data, e.g. uint8 images, is finite by type).
+
+    Args:
+        path: the demo file (robomimic or LIBERO layout; its ``data`` group is checked by
+            ``check_file_env`` first).
+        libero: whether the file is LIBERO format (None: ``libero_hdf5.is_libero_file``).
+        action_dim: the task's action dimension (None: not checked).
+
+    Raises:
+        InputError: one line naming the file, the dataset and, for a non-finite value, its
+            first index (``demos.hdf5: data/demo_3/actions[17, 2] is nan``).
+    """
+    import h5py
+
+    from crest_train.datasets.libero_hdf5 import is_libero_file
+
+    path = Path(path)
+    if libero is None:
+        libero = is_libero_file(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if "data" not in f or not isinstance(f["data"], h5py.Group):
+                raise InputError(f"{path}: not a demo file (no 'data' group)")
+            for name in f["data"]:
+                _check_group(path, f["data"][name], f"data/{name}", libero, action_dim)
+    except (OSError, KeyError) as exc:  # h5py: a truncated or corrupt file
+        msg = str(exc).splitlines()[0].strip("'\"") if str(exc) else type(exc).__name__
+        raise InputError(f"{path}: {msg}") from None
+
+
+def _check_group(path: Path, g, where: str, libero: bool, action_dim: int | None) -> None:
+    """The checks of ``check_demo_arrays`` on one demo group ``g`` (at ``where``)."""
+    import h5py
+
+    if not isinstance(g, h5py.Group):
+        raise InputError(f"{path}: {where} is not a demo group (a dataset)")
+    if not isinstance(g.get("actions"), h5py.Dataset):
+        raise InputError(f"{path}: {where} has no 'actions' dataset")
+    has_start = "init_snapshot" in g or "init_state" in g.attrs
+    if not isinstance(g.get("states"), h5py.Dataset) and not (libero and has_start):
+        raise InputError(f"{path}: {where} has no 'states' dataset")
+    shape = g["actions"].shape
+    if shape and shape[0] == 0:
+        raise InputError(f"{path}: {where} is empty (no actions)")
+    if action_dim is not None and (len(shape) != 2 or shape[1] != action_dim):
+        raise InputError(
+            f"{path}: {where}/actions has shape {shape}, the task's actions are ({action_dim},)"
+        )
+    rows = shape[0] if shape else None
+    for key in ("actions", "states"):
+        if key in g:
+            _check_finite(path, f"{where}/{key}", g[key], None if libero else rows)
+    obs = g.get("obs")
+    if obs is not None and not isinstance(obs, h5py.Group):
+        raise InputError(f"{path}: {where}/obs is not a group")
+    for key, ds in (obs or {}).items():
+        if isinstance(ds, h5py.Dataset) and ds.dtype.kind in "fc":
+            _check_finite(path, f"{where}/obs/{key}", ds, None if libero else rows)
+    if not libero and ("init_snapshot" in g or any(k in (obs or {}) for k in OUR_OBS)):
+        if obs is None:
+            raise InputError(
+                f"{path}: {where} has no 'obs' group (a demo with an init_snapshot is not "
+                f"replayed: it needs obs/{OUR_OBS[0]} and obs/{OUR_OBS[1]})"
+            )
+        for key in OUR_OBS:
+            if key not in obs:
+                raise InputError(f"{path}: {where}/obs/{key} is missing")
+    snap = g.get("init_snapshot")
+    for key in ("flat", "mujoco"):
+        if isinstance(snap, h5py.Group) and isinstance(snap.get(key), h5py.Dataset):
+            _check_finite(path, f"{where}/init_snapshot/{key}", snap[key])
+    if libero and "init_state" in g.attrs:
+        _check_finite(path, f"{where}.attrs['init_state']", np.asarray(g.attrs["init_state"]))
+
+
+def _check_finite(path: Path, where: str, ds, rows: int | None = None) -> None:
+    """``ds`` (an h5py dataset or array) is real numbers, all finite; ``rows`` rows if given.
+
+    Read in blocks of ``_BLOCK_ROWS`` rows; a bad value is named by its first index.
+    """
+    if ds.dtype.kind not in "fiu":
+        raise InputError(f"{path}: {where} has dtype {ds.dtype}, not real numbers")
+    shape = ds.shape
+    if rows is not None and (not shape or shape[0] != rows):
+        got = shape[0] if shape else "no"
+        raise InputError(f"{path}: {where} has {got} rows, its demo has {rows} actions")
+    if ds.dtype.kind != "f":
+        return
+    if not shape:
+        value = np.asarray(ds[()])
+        if not np.isfinite(value):
+            raise InputError(f"{path}: {where} is {value}")
+        return
+    for start in range(0, shape[0], _BLOCK_ROWS):
+        block = np.asarray(ds[start : start + _BLOCK_ROWS])
+        bad = ~np.isfinite(block)
+        if bad.any():
+            index = np.argwhere(bad)[0]
+            value = block[tuple(index)]
+            index[0] += start
+            raise InputError(f"{path}: {where}[{', '.join(str(int(i)) for i in index)}] is {value}")
 
 
 def _check_demo(path: Path, demo, action_dim: int) -> None:

@@ -11,6 +11,7 @@ replay from our own demos is bitwise; foreign files replay from ``states[0]`` in
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import h5py
@@ -30,13 +31,19 @@ def write_demos(path: str | Path, env_args: dict, demos: list[Demo]) -> Path:
     if path.exists():
         raise FileExistsError(f"{path}: demo file exists; refusing to overwrite it")
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with h5py.File(tmp, "w") as f:
-        data = f.create_group("data")
-        data.attrs["env_args"] = json.dumps(env_args)
-        data.attrs["total"] = int(sum(d.length for d in demos))
-        for d in demos:
-            _write_demo(data.create_group(d.name), d)
-    tmp.rename(path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            data.attrs["env_args"] = json.dumps(env_args)
+            data.attrs["total"] = int(sum(d.length for d in demos))
+            for d in demos:
+                _write_demo(data.create_group(d.name), d)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())  # on disk before the rename makes it the file
+        tmp.rename(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

@@ -13,6 +13,7 @@ LeRobot feeds images to policies.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -165,8 +166,22 @@ def _make_optimizer(policy: LeRobotPolicy, lr: float | None, steps: int):
     return optimizer, scheduler, float(getattr(preset, "grad_clip_norm", 0.0))
 
 
-def _train_step(model, batch, optimizer, scheduler, clip: float) -> float:
+def _train_step(model, batch, optimizer, scheduler, clip: float, where: str = "bc") -> float:
+    """One optimizer step on ``batch``; its loss (before the step).
+
+    Raises:
+        NonFiniteLossError: the loss is NaN or infinite (``where`` names the stage and step);
+            raised before the step changes any weight.
+    """
     loss, _ = model.forward(batch)
+    value = float(loss.detach())
+    if not math.isfinite(value):
+        from crest_train.errors import NonFiniteLossError
+
+        raise NonFiniteLossError(
+            f"{where}: non-finite training loss ({value}); stopped (check the data for "
+            "NaN / inf and lower the learning rate)"
+        )
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if clip > 0:
@@ -174,7 +189,7 @@ def _train_step(model, batch, optimizer, scheduler, clip: float) -> float:
     optimizer.step()
     if scheduler is not None:
         scheduler.step()
-    return float(loss.detach())
+    return value
 
 
 def train_bc(
@@ -187,6 +202,7 @@ def train_bc(
     progress: bool = True,
     update_stats: bool = False,
     num_threads: int | None = 1,
+    stage: str = "bc",
 ) -> list[float]:
     """Behaviour-clone ``data`` into ``policy`` in place with LeRobot's loss and optimizer preset.
 
@@ -206,9 +222,14 @@ def train_bc(
         update_stats: Replace the policy's normalisation stats by ``compute_stats(data)`` first;
             by default a trained policy keeps the stats it was trained with.
         num_threads: ``torch.set_num_threads`` value (None leaves it alone).
+        stage: what is trained, for the error message (``0_base``, ``1_dart``, ...).
 
     Returns:
         The training loss of every step (normalised-action units), length ``steps``.
+
+    Raises:
+        NonFiniteLossError: a step's loss is NaN or infinite (one line naming ``stage`` and
+            the step); the policy keeps the weights of the step before.
     """
     if num_threads is not None:
         torch.set_num_threads(num_threads)
@@ -221,10 +242,11 @@ def train_bc(
     policy.model.train()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        for _ in tqdm(range(steps), disable=not progress, desc=f"bc {policy.config.type}"):
+        for i in tqdm(range(steps), disable=not progress, desc=f"bc {policy.config.type}"):
             rows = torch.randint(len(windowed), (batch_size,), generator=generator)
             batch = policy.preprocessor(windowed.sample(rows))
-            losses.append(_train_step(policy.model, batch, optimizer, scheduler, clip))
+            where = f"{stage} ({policy.config.type}): step {i + 1} of {steps}"
+            losses.append(_train_step(policy.model, batch, optimizer, scheduler, clip, where))
     policy.model.eval()
     policy.reset(policy.n_envs)
     return losses

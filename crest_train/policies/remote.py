@@ -43,6 +43,16 @@ and so is an empty instruction (naming ``policy.instruction``), unless the clien
 says so once); an OpenVLA-OFT model then acts blind: useful to exercise the protocol, not to
 measure the VLA.
 
+Outages: a request that meets a connection error, a time-out or a 5xx answer is retried
+``tries`` times in all, sleeping ``backoff_s * 2**k`` between attempts (defaults 6 and 1 s:
+1 + 2 + 4 + 8 + 16 = 31 s), one WARNING line per retry naming the url. When its tries run out
+it raises :class:`ServerUnavailable` (a ``RemotePolicyError``; one line naming the url and the
+last cause): the rollout loop turns the batch's unfinished rollouts into error rows marked
+``transient`` (redone on resume) and goes on, so a server back within the audit serves the next
+batch. After ``give_up_after`` such requests in a row (default 3: ~1.5 min of a dead server)
+the client raises a plain ``RemotePolicyError`` instead, which stops the run with one line; an
+answered request resets the count.
+
 ``probe(obs)`` sends one request built from a real observation batch (env 0) before any
 rollout and checks the answer: JSON (json_numpy), a finite (K, ``action_dim``) chunk (K >= 1,
 or ``chunk`` when given); anything else raises ``RemotePolicyError`` naming the url and the
@@ -51,6 +61,8 @@ field. The probe's chunk is discarded and no env's queue or session changes.
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
 import uuid
 import warnings
@@ -62,6 +74,8 @@ import numpy as np
 
 from crest_train.errors import InputError
 from crest_train.policies.base import ObservationBatch
+
+log = logging.getLogger(__name__)
 
 STATE_KEY = "observation.state"
 AGENTVIEW_KEY = "observation.images.agentview"
@@ -79,6 +93,15 @@ class RemotePolicyError(InputError):
     """A policy server could not be reached or did not give usable actions (one-line message).
 
     An ``InputError``: the CLI prints it as one line and exits with status 2.
+    """
+
+
+class ServerUnavailable(RemotePolicyError):
+    """A request's tries ran out on connection errors, time-outs or 5xx answers (one line).
+
+    The server, not the rollout, failed: the rollout loop records the rollouts it cut short as
+    error rows marked ``transient`` (redone on resume) and goes on. Left uncaught, it stops the
+    run with its line as any ``RemotePolicyError`` does.
     """
 
 
@@ -224,36 +247,52 @@ class ActClient:
     """``POST {url}/act`` with json_numpy bodies, time-outs and bounded retries with backoff.
 
     Connection errors, time-outs and 5xx answers are retried (``tries`` attempts in all, sleeping
-    ``backoff_s * 2**k`` between them); 4xx answers and the ``"error"`` answer are not.
+    ``backoff_s * 2**k`` between them, one WARNING line each); 4xx answers and the ``"error"``
+    answer are not. Thread-safe (``RemotePolicy`` may post from several threads).
 
     Args:
         url: Server root, e.g. ``http://127.0.0.1:8777`` (a trailing ``/act`` is accepted).
         timeout_s: Per-request time-out (connect, read, write), seconds.
-        tries: Attempts per request (>= 1).
-        backoff_s: First sleep between attempts, seconds; doubles each retry.
+        tries: Attempts per request (>= 1); the default 6 with ``backoff_s=1`` waits 31 s.
+        backoff_s: First sleep between attempts, seconds (>= 0); doubles each retry.
         token: Sent as ``Authorization: Bearer <token>`` when given.
+        give_up_after: Requests in a row whose tries ran out after which a request raises a
+            plain ``RemotePolicyError`` (stop the run) instead of ``ServerUnavailable``
+            (record and go on); 0: never. An answered request resets the count.
     """
 
     def __init__(
         self,
         url: str,
         timeout_s: float = 30.0,
-        tries: int = 3,
-        backoff_s: float = 0.5,
+        tries: int = 6,
+        backoff_s: float = 1.0,
         token: str | None = None,
+        give_up_after: int = 3,
     ):
         import httpx
 
         if tries < 1:
             raise ValueError(f"tries: must be >= 1, got {tries}")
+        if backoff_s < 0:
+            raise ValueError(f"backoff_s: must be >= 0, got {backoff_s}")
+        if give_up_after < 0:
+            raise ValueError(f"give_up_after: must be >= 0, got {give_up_after}")
         url = url.rstrip("/")
         self.url = url[: -len("/act")] if url.endswith("/act") else url
         self.tries = tries
         self.backoff_s = backoff_s
+        self.give_up_after = give_up_after
+        self.outages = 0
+        """Requests in a row whose tries ran out (0 once a request is answered)."""
+        self._lock = threading.Lock()
         headers = {"Content-Type": "application/json"}
         if token:
             headers["Authorization"] = f"Bearer {token}"
         self._http = httpx.Client(timeout=timeout_s, headers=headers)
+        quiet = logging.getLogger("httpx")  # one INFO line per request: one per control step
+        if quiet.level == logging.NOTSET:
+            quiet.setLevel(logging.WARNING)
 
     def close(self) -> None:
         """Close the connection pool."""
@@ -263,8 +302,10 @@ class ActClient:
         """The decoded JSON answer of ``POST {url}{route}``.
 
         Raises:
-            RemotePolicyError: unreachable after ``tries`` attempts, a 4xx answer, a body that
-                is not JSON, or the answer ``"error"``.
+            ServerUnavailable: no answer after ``tries`` attempts (connection errors, time-outs,
+                5xx), fewer than ``give_up_after`` requests in a row.
+            RemotePolicyError: the same, the ``give_up_after``-th request in a row; a 4xx
+                answer, a body that is not JSON, or the answer ``"error"``.
         """
         import json_numpy
 
@@ -293,25 +334,44 @@ class ActClient:
 
         reason = ""
         for attempt in range(self.tries):
-            if attempt:
-                time.sleep(self.backoff_s * 2 ** (attempt - 1))
             try:
                 reply = self._http.request(method, self.url + route, **kwargs)
             except httpx.TransportError as exc:
                 reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-                continue
-            if reply.status_code >= 500:
+            else:
+                if reply.status_code < 500:
+                    with self._lock:
+                        self.outages = 0
+                    if reply.status_code >= 400:
+                        raise RemotePolicyError(
+                            f"server at {self.url} refused {route}: HTTP {reply.status_code}: "
+                            f"{_error_text(reply)}"
+                        )
+                    return reply
                 reason = f"HTTP {reply.status_code}: {_one_line(reply.text)}"
-                continue
-            if reply.status_code >= 400:
-                raise RemotePolicyError(
-                    f"server at {self.url} refused {route}: HTTP {reply.status_code}: "
-                    f"{_error_text(reply)}"
+            if attempt + 1 < self.tries:
+                delay = self.backoff_s * 2**attempt
+                log.warning(
+                    "server at %s: %s %s failed (%s); retry %d of %d in %.3g s",
+                    self.url,
+                    method,
+                    route,
+                    _one_line(reason),
+                    attempt + 1,
+                    self.tries - 1,
+                    delay,
                 )
-            return reply
-        raise RemotePolicyError(
-            f"server at {self.url} unreachable after {self.tries} tries: {reason}"
-        )
+                time.sleep(delay)
+        message = f"server at {self.url} unreachable after {self.tries} tries: {_one_line(reason)}"
+        with self._lock:
+            self.outages += 1
+            outages = self.outages
+        if self.give_up_after and outages >= self.give_up_after:
+            raise RemotePolicyError(
+                f"{message}; {outages} requests in a row unanswered, stopping (rerun the same "
+                "command once the server is back: finished rollouts are kept, failed ones redone)"
+            )
+        raise ServerUnavailable(message)
 
 
 def _one_line(text: str, limit: int = 300) -> str:
@@ -389,8 +449,11 @@ class RemotePolicy:
         instruction: Task language sent with every request (OFT prompts with it).
         n_envs: Initial number of parallel envs (``reset(n)`` changes it).
         timeout_s: Per-request time-out, seconds.
-        tries: Attempts per request on connection errors / time-outs / 5xx.
-        backoff_s: First sleep between attempts, seconds (doubles each retry).
+        tries: Attempts per request on connection errors / time-outs / 5xx (default 6).
+        backoff_s: First sleep between attempts, seconds (doubles each retry; default 1: the
+            six tries wait 31 s in all).
+        give_up_after: Requests in a row left unanswered after which the client stops the run
+            (``ActClient``; 0: never).
         token: Bearer token for servers that require one.
         max_workers: Requests in flight at once when several envs need chunks (1: sequential).
         action_dim: Width of the actions the server must return.
@@ -415,8 +478,9 @@ class RemotePolicy:
         instruction: str = "",
         n_envs: int = 1,
         timeout_s: float = 30.0,
-        tries: int = 3,
-        backoff_s: float = 0.5,
+        tries: int = 6,
+        backoff_s: float = 1.0,
+        give_up_after: int = 3,
         token: str | None = None,
         max_workers: int = 1,
         action_dim: int = 7,
@@ -429,7 +493,12 @@ class RemotePolicy:
         if convention not in CONVENTIONS:
             raise ValueError(f"convention: {convention!r} not in {CONVENTIONS}")
         self.client = ActClient(
-            url, timeout_s=timeout_s, tries=tries, backoff_s=backoff_s, token=token
+            url,
+            timeout_s=timeout_s,
+            tries=tries,
+            backoff_s=backoff_s,
+            token=token,
+            give_up_after=give_up_after,
         )
         self.url = self.client.url
         self.convention = convention
@@ -517,7 +586,10 @@ class RemotePolicy:
             float32 (B, action_dim) actions, env-ready (LIBERO gripper conventions applied).
 
         Raises:
-            RemotePolicyError: the server failed (see ``ActClient.post``), or (LIBERO
+            ServerUnavailable: a request's tries ran out (``ActClient.post``): the server,
+                not the episode, failed; no queue was filled.
+            RemotePolicyError: the server answered wrongly or stopped answering for
+                ``give_up_after`` requests in a row (see ``ActClient.post``), or (LIBERO
                 convention, without ``blind``) the observation lacks an image or the
                 instruction is empty.
         """

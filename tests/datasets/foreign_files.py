@@ -243,3 +243,56 @@ def stock_playback(path: Path, name: str, env=None) -> tuple[float, bool, np.nda
         success = success or bool(env._check_success())
     played = np.array(played)
     return float(np.max(np.abs(played - states))), success, played
+
+
+LIBERO_TASK = "libero_object/0"
+"""The LIBERO task ``record_libero_layout_file`` names (through its BDDL file name)."""
+
+
+def record_libero_layout_file(path: Path, n: int = 2, steps: int = 20, seed: int = 0) -> Path:
+    """``n`` demos laid out as LIBERO's own datasets are (``libero_object/0``), values made up.
+
+    LIBERO's ``scripts/create_dataset.py`` layout: ``data`` attrs ``problem_info`` (JSON with
+    ``language_instruction``), ``bddl_file_name`` (a path of the machine that wrote it),
+    ``env_args`` (JSON: ``env_name``, ``type``, ``env_kwargs`` with the BDDL file),
+    ``macros_applied``; per demo ``actions`` (T, 7), ``states`` (T, S), ``robot_states``,
+    ``rewards``, ``dones``, ``obs/{ee_pos, ee_ori, ee_states, gripper_states, joint_states}``
+    float64 and ``obs/{agentview_rgb, eye_in_hand_rgb}`` uint8 (T, 8, 8, 3); attrs
+    ``num_samples``, ``init_state``, ``model_file``. The numbers are random (finite): enough
+    for the checks made before any replay, not for a replay.
+    """
+    from crest_train.envs.libero_env import load_suite
+
+    task = load_suite("libero_object").get_task(0)
+    bddl = f"/home/someone/LIBERO/libero/libero/bddl_files/libero_object/{task.bddl_file}"
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = json.dumps(
+            {"problem_name": "libero_tabletop_manipulation", "language_instruction": task.language}
+        )
+        data.attrs["bddl_file_name"] = bddl
+        env_kwargs = {"bddl_file_name": bddl, "robots": ["Panda"], "control_freq": 20}
+        data.attrs["env_args"] = json.dumps(
+            {"env_name": "OffScreenRenderEnv", "type": 1, "env_kwargs": env_kwargs}
+        )
+        data.attrs["macros_applied"] = "{}"
+        for i in range(n):
+            g = data.create_group(f"demo_{i}")
+            g.create_dataset("actions", data=rng.uniform(-1, 1, (steps, 7)))
+            states = rng.normal(size=(steps, 79))
+            g.create_dataset("states", data=states)
+            g.create_dataset("robot_states", data=rng.normal(size=(steps, 9)))
+            g.create_dataset("rewards", data=np.zeros(steps, np.uint8))
+            g.create_dataset("dones", data=np.zeros(steps, np.uint8))
+            for key, dim in (("ee_pos", 3), ("ee_ori", 3), ("ee_states", 6)):
+                g.create_dataset(f"obs/{key}", data=rng.normal(size=(steps, dim)))
+            g.create_dataset("obs/gripper_states", data=rng.normal(size=(steps, 2)))
+            g.create_dataset("obs/joint_states", data=rng.normal(size=(steps, 7)))
+            for key in ("agentview_rgb", "eye_in_hand_rgb"):
+                image = rng.integers(0, 255, (steps, 8, 8, 3), np.uint8)
+                g.create_dataset(f"obs/{key}", data=image)
+            g.attrs["num_samples"] = steps
+            g.attrs["init_state"] = states[0]
+            g.attrs["model_file"] = "<mujoco/>"
+    return path
