@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crest_train.audit.rows import write_atomic
+from crest_train.audit.rows import save_npz_atomic, write_atomic
 from crest_train.config import Config
 from crest_train.plugins import arm_algos, task_names
 from crest_train.provenance import (
@@ -331,7 +331,9 @@ class Runner:
         budget_path = ckpt.with_suffix(".budget.json")
         external = algo.finetune == "external"
         if ckpt.exists():
-            policy = load_policy(str(ckpt))
+            policy = load_policy(
+                str(ckpt), trust_processor_code=self.cfg.policy.trust_processor_code
+            )
         elif external and budget_path.exists():  # collected and exported by an earlier run
             policy = None
         else:
@@ -350,24 +352,22 @@ class Runner:
             )
             result = ALGOS.make(algo.name, algo).train(ctx)
             policy = result.policy
-            if policy is not None:
-                policy.save(ckpt)
-                self._record_render(tr, ckpt, policy)
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
             if result.data:
-                ckpt.parent.mkdir(parents=True, exist_ok=True)
-                np.savez(ckpt.with_suffix(".data.npz"), **result.data)
-            budget_path.parent.mkdir(parents=True, exist_ok=True)
-            budget_path.write_text(json.dumps({"budget": result.budget, "info": result.info}))
+                save_npz_atomic(ckpt.with_suffix(".data.npz"), result.data)
+            write_atomic(budget_path, json.dumps({"budget": result.budget, "info": result.info}))
+            if policy is not None:  # last: a checkpoint on disk is a finished stage
+                policy.save(ckpt, extra_files=self._render_files(tr, policy))
         budget = json.loads(budget_path.read_text()) if budget_path.exists() else None
         return policy, budget
 
-    def _record_render(self, tr: TaskRun, ckpt: Path, policy) -> None:
-        """``render.json`` beside a stage checkpoint whose policy reads the task's images."""
-        from crest_train.policies.render_record import write_render_record
+    def _render_files(self, tr: TaskRun, policy) -> dict[str, str]:
+        """``render.json`` for a stage checkpoint whose policy reads the task's images."""
+        from crest_train.policies.render_record import render_files
 
         features = getattr(getattr(policy, "config", None), "input_features", None) or {}
         cameras = [c for c in tr.view.cameras if f"observation.images.{c}" in features]
-        write_render_record(ckpt, cameras, tr.view.image_size, self.cfg.task.render.flags())
+        return render_files(cameras, tr.view.image_size, self.cfg.task.render.flags())
 
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()

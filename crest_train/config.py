@@ -154,6 +154,10 @@ class PolicyConfig:
     give_up_after: int = 3
     """Remote policies: requests in a row left unanswered after which the run stops with one
     line (0: never; an answered request resets the count)."""
+    trust_processor_code: bool = False
+    """Let ``checkpoint``'s processor files name steps by a ``"class"`` import path: LeRobot
+    imports and calls that code when it loads them. Off: such a checkpoint is refused with one
+    line naming the file and the class, at config time (``policies.checkpoint``)."""
     binarize_gripper: bool = True
     """openvla_oft_remote: snap the answered gripper to its sign (OpenVLA-OFT's LIBERO eval)."""
     send_obs: bool = False

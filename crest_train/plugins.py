@@ -62,6 +62,7 @@ def check_plugins(cfg: Config) -> None:
     _check_checkpoints(cfg, tasks)
     _check_trainable_inputs(cfg, tasks)
     _check_render(cfg, tasks)
+    _check_checkpoint_files(cfg, tasks)
     external = cfg.algo.finetune == "external"
     check(
         cfg.stages == 0 or trainable(cfg.policy.type) or external,
@@ -138,6 +139,22 @@ def _check_checkpoints(cfg: Config, tasks: tuple[str, ...]) -> None:
     for t in tasks:
         path = cfg.policy.checkpoint_for(t)
         check(Path(path).is_dir(), "policy.checkpoint", f"no checkpoint at '{path}'")
+
+
+def _check_checkpoint_files(cfg: Config, tasks: tuple[str, ...]) -> None:
+    """Each checkpoint's files present and readable, and no processor code (before any work)."""
+    if cfg.policy.checkpoint is None:
+        return
+    from crest_train.errors import InputError
+    from crest_train.policies.checkpoint import check_checkpoint
+
+    for t in tasks:
+        try:  # JSON and safetensors headers only: no torch, no LeRobot
+            check_checkpoint(
+                cfg.policy.checkpoint_for(t), trust_processor_code=cfg.policy.trust_processor_code
+            )
+        except InputError as exc:
+            check(False, "policy.checkpoint", str(exc).splitlines()[0])
 
 
 def _check_trainable_inputs(cfg: Config, tasks: tuple[str, ...]) -> None:

@@ -7,7 +7,7 @@ from hydra import compose, initialize_config_dir
 
 import crest_train
 from crest_train.algos import ALGOS
-from crest_train.config import Config
+from crest_train.config import Config, PolicyConfig
 from crest_train.plugins import arm_algos, register_configs, task_names
 from crest_train.plugins import validated as to_config
 from crest_train.policies.build import trainable
@@ -149,8 +149,11 @@ def test_suite_needs_per_task_checkpoints_and_no_single_demo_file(tmp_path):
         to_config(_compose(["task=suite_default", f"policy.checkpoint={tmp_path / 'ckpt'}"]))
     for t in ("lift", "stack", "pick_place_can", "door"):
         (tmp_path / t).mkdir()
-    cfg = to_config(_compose(["task=suite_default", f"policy.checkpoint={tmp_path}/%task%"]))
-    assert cfg.policy.checkpoint_for("door") == str(tmp_path / "door")
+    with pytest.raises(ValueError, match=r"policy.checkpoint: .*/lift/config.json: missing"):
+        to_config(_compose(["task=suite_default", f"policy.checkpoint={tmp_path}/%task%"]))
+    assert PolicyConfig(checkpoint=f"{tmp_path}/%task%").checkpoint_for("door") == str(
+        tmp_path / "door"
+    )
     demo_file = tmp_path / "demos.hdf5"
     demo_file.write_bytes(b"")
     with pytest.raises(ValueError, match=r"demos.path: one demo file cannot serve the suite"):

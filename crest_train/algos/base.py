@@ -225,7 +225,7 @@ def previous_data(ckpt_dir, i: int, arm: str) -> dict | None:
     from crest_train.datasets.generate import concat_bc
 
     files = [ckpt_dir / f"{j}_{arm}.data.npz" for j in range(1, i)]
-    parts = [dict(np.load(f)) for f in files if f.exists()]
+    parts = [dict(np.load(f, allow_pickle=False)) for f in files if f.exists()]
     return concat_bc(*parts) if parts else None
 
 

@@ -6,8 +6,9 @@ import json
 import time
 from pathlib import Path
 
+from crest_train.audit.rows import write_atomic
 from crest_train.config import Config
-from crest_train.policies.render_record import write_render_record
+from crest_train.policies.render_record import render_files
 
 
 def policy_inputs(cfg: Config, view) -> tuple[str, ...]:
@@ -41,7 +42,7 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
     from crest_train.policies.bc import train_bc
 
     if ckpt.exists():
-        return load_policy(str(ckpt))
+        return load_policy(str(ckpt), trust_processor_code=cfg.policy.trust_processor_code)
     t0 = time.time()
     keys = (STATE_KEY, ENV_STATE_KEY)
     if view is not None:
@@ -58,10 +59,8 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
         progress=progress,
         stage=f"{ckpt.name} BC",
     )
-    policy.save(ckpt)
     cameras = [k.removeprefix("observation.images.") for k in keys if "images." in k]
-    if cameras:
-        write_render_record(ckpt, cameras, view.image_size, cfg.task.render.flags())
+    files = render_files(cameras, view.image_size, cfg.task.render.flags()) if cameras else {}
     record = {
         "train_time_s": time.time() - t0,
         "bc_steps": cfg.policy.bc_steps,
@@ -70,7 +69,9 @@ def train_base(cfg: Config, train_demos, ckpt: Path, progress: bool, view=None):
         "demos": len(train_demos),
         "inputs": list(keys),
     }
-    ckpt.with_suffix(".train.json").write_text(json.dumps(record))
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(ckpt.with_suffix(".train.json"), json.dumps(record))
+    policy.save(ckpt, extra_files=files)  # last: a checkpoint on disk is a finished stage
     return policy
 
 
@@ -110,7 +111,9 @@ def base_policy(
     if p.checkpoint:
         from crest_train.policies.conventions import wrap
 
-        return wrap(load_policy(p.checkpoint_for(task)), convention, instruction)
+        trust = p.trust_processor_code
+        policy = load_policy(p.checkpoint_for(task), trust_processor_code=trust)
+        return wrap(policy, convention, instruction)
     if trainable(p.type):
         return train_base(cfg, train_demos, task_dir / "checkpoints" / "0_base", progress, view)
     blind = cfg.task.cameras is not None and not cfg.task.cameras  # task.cameras=[]

@@ -202,6 +202,24 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def save_npz_atomic(path: str | Path, arrays: dict) -> None:
+    """``np.savez(path, **arrays)`` through a temporary name and a rename.
+
+    As :func:`write_atomic`: a killed save leaves the old file or none, never a torn one.
+    """
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.npz")
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same directory and a rename.
 

@@ -98,7 +98,7 @@ def export_one(path: Path, fmt: str, out: Path, args: argparse.Namespace) -> Pat
             raise ExportError(f"{path}: BC data has no simulator states; only --format lerobot")
         from crest_train.datasets.export_lerobot import export_lerobot
 
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}  # camera images stay uint8 (N, H, W, 3)
         written = export_lerobot(data, out, args.repo_id, args.fps, instruction)
         _copy_render_record(path, written)

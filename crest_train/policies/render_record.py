@@ -13,15 +13,22 @@ RENDER_RECORD = "render.json"
 """Beside a checkpoint trained here on images: the cameras, image size and render flags."""
 
 
-def write_render_record(ckpt: Path, cameras, image_size: int, flags: dict) -> None:
-    """Record in ``ckpt/render.json`` how the images a checkpoint was trained on were rendered.
+def render_files(cameras, image_size: int, flags: dict) -> dict[str, str]:
+    """``{"render.json": text}``: how the images a checkpoint was trained on were rendered.
 
-    Only for a policy that reads images (``cameras`` non-empty); nothing is written otherwise.
+    For the checkpoint's save (``policy.save(ckpt, extra_files=...)``), so the record is part
+    of the same atomic write. Empty for a policy that reads no images (``cameras`` empty).
     """
     if not cameras:
-        return
+        return {}
     record = {"cameras": list(cameras), "image_size": int(image_size), "render": dict(flags)}
-    (Path(ckpt) / RENDER_RECORD).write_text(json.dumps(record, indent=1, sort_keys=True))
+    return {RENDER_RECORD: json.dumps(record, indent=1, sort_keys=True)}
+
+
+def write_render_record(ckpt: Path, cameras, image_size: int, flags: dict) -> None:
+    """Write :func:`render_files` into an existing directory ``ckpt`` (nothing without cameras)."""
+    for name, text in render_files(cameras, image_size, flags).items():
+        (Path(ckpt) / name).write_text(text)
 
 
 def read_render_record(ckpt: str | Path) -> dict | None:
