@@ -147,12 +147,22 @@ def _check_checkpoint_files(cfg: Config, tasks: tuple[str, ...]) -> None:
         return
     from crest_train.errors import InputError
     from crest_train.policies.checkpoint import check_checkpoint
+    from crest_train.policies.conventions import checkpoint_input_features, detect
 
     for t in tasks:
+        path = cfg.policy.checkpoint_for(t)
+        if cfg.policy.obs_convention == "auto":  # a feature no convention gives, named first
+            try:
+                features = checkpoint_input_features(path)
+            except InputError:  # no readable config.json: check_checkpoint names the problem
+                features = None
+            if features is not None:
+                try:
+                    detect(features, path)
+                except InputError as exc:
+                    check(False, "policy.checkpoint", str(exc).splitlines()[0])
         try:  # JSON and safetensors headers only: no torch, no LeRobot
-            check_checkpoint(
-                cfg.policy.checkpoint_for(t), trust_processor_code=cfg.policy.trust_processor_code
-            )
+            check_checkpoint(path, trust_processor_code=cfg.policy.trust_processor_code)
         except InputError as exc:
             check(False, "policy.checkpoint", str(exc).splitlines()[0])
 

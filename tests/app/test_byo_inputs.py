@@ -98,8 +98,8 @@ class WrongChunk(BaseHTTPRequestHandler):
         pass
 
 
-def test_oft_server_with_the_wrong_chunk_stops_before_any_rollout(earlier_run):
-    run_dir, rows = earlier_run
+def test_oft_server_with_the_wrong_chunk_stops_before_any_rollout(tmp_path):
+    run_dir = tmp_path / "run"  # a fresh dir: another config's dir is refused before the probe
     server = ThreadingHTTPServer(("127.0.0.1", 0), WrongChunk)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     url = f"http://127.0.0.1:{server.server_port}"
@@ -117,7 +117,7 @@ def test_oft_server_with_the_wrong_chunk_stops_before_any_rollout(earlier_run):
     line = one_line_error(proc)
     assert url in line and "policy.url" in line
     assert WrongChunk.requests == 1  # the probe, and no rollout after it
-    assert (run_dir / "rows.jsonl").read_bytes() == rows
+    assert not (run_dir / "rows.jsonl").exists()
 
 
 @pytest.mark.slow
