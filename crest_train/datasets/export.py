@@ -168,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{path} -> {written}")
     except (ExportError, OSError, KeyError, ValueError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if str(args.source) not in msg:  # h5py's and numpy's messages name no file
+            msg = f"{args.source}: {msg}"
         print(f"error: {msg}", file=sys.stderr)
         return 2
     return 0
