@@ -263,10 +263,25 @@ class AuditConfig:
     rows."""
     n_workers: int = 2
     ray_address: str | None = None
+    """The Ray cluster ``executor=ray`` connects to (``ray.init(address=...)``): ``auto`` (the
+    one ``ray start`` started on this machine) or ``<head ip>:6379`` (its GCS); ``ray://...``
+    (Ray Client) also needs ``grpcio`` (``ray[client]``), which the lock lacks. None:
+    ``RAY_ADDRESS``, else a local Ray for the run. Every node needs this repo's environment;
+    the policy still acts in this process."""
     seed: int = 0
 
     def __post_init__(self) -> None:
         check(bool(self.phases), "audit.phases", "must not be empty")
+        check(
+            self.ray_address is None or self.executor == "ray",
+            "audit.ray_address",
+            f"is read by audit.executor=ray only, got executor '{self.executor}'",
+        )
+        check(
+            self.ray_address is None or bool(str(self.ray_address).strip()),
+            "audit.ray_address",
+            "must not be empty (leave it unset for a local Ray)",
+        )
         check(
             all(0 <= p < 1 for p in self.phases),
             "audit.phases",

@@ -420,17 +420,20 @@ class EnvPool(_PoolBase):
 class RayEnvPool(_PoolBase):
     """``n_envs`` envs spread over ``n_workers`` Ray actors (the ``ray`` executor).
 
-    Same interface and rows as :class:`EnvPool`; the actors may sit on any node of the Ray
-    cluster (each imports ``crest_train``, so it must be installed there).
+    Same interface and rows as :class:`EnvPool`; the actors are spread over the nodes of the
+    Ray cluster (``SPREAD`` scheduling), and each unpickles ``make_env`` there in the Python
+    environment its node was started from (``ray start`` from this repo's venv: the same
+    ``crest_train`` commit and dependencies on every node; nothing is shipped).
 
     Args:
         make_env: builds one env; must pickle.
         n_envs: total envs (the batch size).
         n_workers: actors (at most ``n_envs``).
         num_cpus: CPUs Ray reserves per actor (an actor steps its envs one after the other).
-        init_kwargs: ``ray.init`` arguments when Ray is not initialised yet (default: a local
-            instance, or the cluster named by ``RAY_ADDRESS``; dashboard off). A Ray started
-            here is shut down by ``close``.
+        init_kwargs: ``ray.init`` arguments when Ray is not initialised yet, e.g.
+            ``{"address": "auto"}`` (``audit.ray_address``); default: the cluster named by
+            ``RAY_ADDRESS``, else a local instance (dashboard off). A Ray initialised here is
+            shut down (a cluster: disconnected from) by ``close``.
 
     Raises:
         WorkerDied: an actor could not build its envs (Ray reports the actor dead, with the
@@ -447,6 +450,11 @@ class RayEnvPool(_PoolBase):
         num_cpus: float = 1.0,
         init_kwargs: dict | None = None,
     ):
+        # A driver run under `uv run` would otherwise make Ray ship the working dir to every
+        # node and start each actor with `uv run` there (each node building the project's env
+        # per job); the actors run the env their node was started from instead. The flag is
+        # read when Ray is imported: set RAY_ENABLE_UV_RUN_RUNTIME_ENV=1 for Ray's way.
+        os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
         import ray
 
         super().__init__(n_envs, n_workers)
@@ -462,9 +470,13 @@ class RayEnvPool(_PoolBase):
         """Start one actor per worker (and Ray, if it is not running) and wait until ready."""
         ray = self._ray
         if not ray.is_initialized():
-            ray.init(**{"include_dashboard": False, **(self._init_kwargs or {})})
+            kwargs = dict(self._init_kwargs or {})
+            if not kwargs.get("address") and not os.environ.get("RAY_ADDRESS"):
+                kwargs.setdefault("include_dashboard", False)  # a local Ray, started here
+            ray.init(**kwargs)
             self._owns_ray = True
-        actor = ray.remote(num_cpus=self._num_cpus)(WorkerEnvs)
+        # SPREAD: one actor per node before two on one (Ray's default packs the driver's node)
+        actor = ray.remote(num_cpus=self._num_cpus, scheduling_strategy="SPREAD")(WorkerEnvs)
         self._actors = [actor.remote(self._make_env, len(ids)) for ids in self.layout]
         try:
             self._get({w: a.ready.remote() for w, a in enumerate(self._actors)}, "startup")
