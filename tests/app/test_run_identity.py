@@ -68,7 +68,7 @@ def test_config_hash_leaves_out_only_row_neutral_fields():
         replace(base, resume="force"),
         replace(base, train_seeds=3),
         replace(base, audit=replace(base.audit, executor="process", n_workers=4)),
-        replace(base, audit=replace(base.audit, ray_address="ray://h:1")),
+        replace(base, audit=replace(base.audit, executor="ray", ray_address="ray://h:1")),
         replace(base, task=replace(base.task, fast_step=False)),
         replace(base, wandb=replace(base.wandb, mode="disabled")),
     ]
