@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crest_train import faults
 from crest_train.audit.rows import save_npz_atomic, write_atomic
 from crest_train.config import Config
 from crest_train.plugins import arm_algos, task_names
@@ -356,6 +357,7 @@ class Runner:
             if result.data:
                 save_npz_atomic(ckpt.with_suffix(".data.npz"), result.data)
             write_atomic(budget_path, json.dumps({"budget": result.budget, "info": result.info}))
+            faults.point("stage.saved")
             if policy is not None:  # last: a checkpoint on disk is a finished stage
                 policy.save(ckpt, extra_files=self._render_files(tr, policy))
         budget = json.loads(budget_path.read_text()) if budget_path.exists() else None

@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 from tqdm.auto import tqdm
 
+from crest_train import faults
 from crest_train.algos.base import Stage, StageContext
 from crest_train.states.reset_source import source_from_cfg
 from crest_train.states.seeds import stable_seed
@@ -83,6 +84,7 @@ class ResetStage(Stage):
                 kept += 1
                 labels += len(rows["action"])
                 self._append(parts, rows, ep)
+            faults.point("collect.episode")
         env.close()
         if not parts:
             return {}, {"env_steps": steps, "expert_labels": 0, "episodes": episodes}

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from crest_train import faults
 from crest_train.audit.rollout import Job, run_jobs, run_open_loop
 from crest_train.audit.rows import RowWriter, job_row_key
 from crest_train.envs.base import SimEnv, SimState
@@ -209,6 +210,7 @@ def run_and_record(
         batch.append({**out, **common})
         if len(batch) >= len(envs):
             written += writer.append(batch)
+            faults.point("audit.batch")
             batch = []
     return written + writer.append(batch)
 

@@ -14,6 +14,7 @@ import math
 import sys
 from pathlib import Path
 
+from crest_train import faults
 from crest_train.audit.metrics import run_metrics
 from crest_train.audit.rows import identity_rows, read_rows, run_config_hash, write_atomic
 from crest_train.config import AuditConfig
@@ -1048,6 +1049,8 @@ def build_report(run_dir: str | Path, n_boot: int = 10_000) -> dict:
     info_path = run_dir / "run_info.json"
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
     rows = identity_rows(read_rows(rows_path), run_config_hash(run_dir))
+    if not rows:
+        raise FileNotFoundError(f"{rows_path}: no rows to report on")
     stages = info.get("stages") or sorted(
         {r["stage"] for r in rows if r["kind"] != "oracle_suffix"}
     )
@@ -1072,6 +1075,7 @@ def build_report(run_dir: str | Path, n_boot: int = 10_000) -> dict:
             metrics["per_stage"][s]["budget"] = b["budget"]
     text = json.dumps(json_ready(metrics), indent=2, sort_keys=True, allow_nan=False)
     write_atomic(run_dir / "metrics.json", text)
+    faults.point("report.write")
     write_atomic(run_dir / "report.md", render_markdown(metrics, info))
     plot_r_sigma(metrics, run_dir / "r_sigma.png")
     plot_stages(metrics, run_dir / "stages.png")

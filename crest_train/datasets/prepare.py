@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crest_train import faults
 from crest_train.config import DemoConfig
 from crest_train.errors import InputError
 
@@ -118,6 +119,7 @@ def prepare_demos(
         _drop_partial(path)
         if not path.exists():
             _generate_into(d, task, horizon, make_env, path, progress)
+            faults.point("demos.saved")
     if d.path:  # the file's env and task are checked before any env is built
         file_task, libero = _file_task(path)
         if file_task != task:

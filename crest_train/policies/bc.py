@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from crest_train import faults
 from crest_train.policies.stats import ACTION, IMAGE_PREFIX, compute_stats, image_keys
 
 if TYPE_CHECKING:
@@ -247,6 +248,7 @@ def train_bc(
             batch = policy.preprocessor(windowed.sample(rows))
             where = f"{stage} ({policy.config.type}): step {i + 1} of {steps}"
             losses.append(_train_step(policy.model, batch, optimizer, scheduler, clip, where))
+            faults.point("finetune.step" if stage.endswith("fine-tuning") else "bc.step")
     policy.model.eval()
     policy.reset(policy.n_envs)
     return losses

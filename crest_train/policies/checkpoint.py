@@ -33,6 +33,7 @@ from dataclasses import MISSING, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from crest_train import faults
 from crest_train.errors import InputError
 
 CONFIG = "config.json"
@@ -342,6 +343,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         _fsync_tree(tmp)
+        faults.point("checkpoint.written")
         if path.exists():
             old = path.with_name(f".{path.name}.old-{tag}")
             os.rename(path, old)

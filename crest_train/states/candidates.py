@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
+from crest_train import faults
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.states.demo import Demo
 from crest_train.states.replay import start_demo
@@ -91,6 +92,7 @@ def suffix_succeeds(env: SimEnv, state: SimState, actions: np.ndarray) -> bool:
 
 def judge(env: SimEnv, cand: Candidate, demo: Demo, zero_steps: int = 10) -> Verdict:
     """Expert-suffix validity and zero-action sanity for one candidate."""
+    faults.point("verify.state")
     valid = suffix_succeeds(env, cand.state, demo.actions[cand.k :])
     zero = np.zeros((zero_steps, demo.actions.shape[1]))
     zero_terminal = suffix_succeeds(env, cand.state, zero)
