@@ -11,6 +11,20 @@ buffers and the env's step counters. Body poses set on the compiled model at res
 places the door through ``model.body_pos`` / ``body_quat``, PickPlace its bins and visual
 targets) are in neither the XML nor the MuJoCo state: snapshots carry all model body poses.
 
+Compiled models are cached at two levels, both bounded, least recently used first out. Each
+process keeps the pristine compiled ``MjModel`` of every XML any env compiled
+(``shared_model_cache_size``, default 8; never handed out, copied with ``mj_copyModel``), and
+each env keeps its own sims of the XMLs it used last (``model_cache_size``, the current one
+included: 4, or 2 with cameras, where each keeps its offscreen GL context). A restore to another
+XML switches to the env's own sim of it, else builds one on a copy of the shared model, else
+compiles (and shares) it; in each case robosuite is then reset deterministically on that sim:
+robosuite's ``reset_from_xml_string`` minus the compile and minus the free of the outgoing sim
+(robosuite's ``MjSim.free`` runs a full ``gc.collect()``, hundreds of ms with torch loaded).
+The sim's compiled body poses are written back first and MuJoCo's data is reset
+(``mj_resetData``), so the env is bitwise what a recompile gives. Sims that leave (evicted, or
+built by robosuite itself: ``robosuite.make``, hard resets) are freed like ``MjSim.free``
+without the collection. ``model_cache_size = 0``: the old path (recompile, robosuite's free).
+
 Observations: robosuite's ``env.step`` returns observables sampled during the step (stale by
 the last substep's integration). Here ``step`` runs robosuite's own substep loop (forward,
 ``_pre_action``, ``mj_step``) without the per-substep observable bookkeeping, then
@@ -43,6 +57,7 @@ import copy
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from typing import NamedTuple
 
 import numpy as np
 
@@ -101,6 +116,11 @@ _BUFFER_ATTRS = ("last", "current", "buf", "ptr", "_size")
 _INT_ATTRS = {"ptr", "_size"}
 _ENV_COUNTERS = ("timestep", "cur_time", "done")
 _RESET_CACHE_SIZE = 32
+_MODEL_CACHE_SIZE = 4
+_MODEL_CACHE_SIZE_CAMERAS = 2
+_SHARED_MODEL_CACHE_SIZE = 8
+_shared_models: OrderedDict[str, object] = OrderedDict()
+"""XML -> pristine compiled ``mujoco.MjModel`` (process-wide, least recently used first)."""
 
 _cameras.configure_gl_backend()  # before anything imports robosuite (its GL choice is final)
 
@@ -135,6 +155,61 @@ def _as_f64(value) -> np.ndarray:
     return np.array(value, dtype=np.float64)
 
 
+class _CompiledModel(NamedTuple):
+    """One env's compiled robosuite ``MjSim`` of one XML and the body poses it compiled to."""
+
+    sim: object
+    body_pos: np.ndarray
+    """(nbody, 3) float64, metres."""
+    body_quat: np.ndarray
+    """(nbody, 4) float64, (w, x, y, z)."""
+
+
+def _compiled_copy(xml: str, keep: int):
+    """A fresh copy of ``xml``'s compiled ``mujoco.MjModel``, compiling it on a miss.
+
+    Args:
+        xml: the exact XML to compile.
+        keep: pristine models the process keeps (least recently used dropped; 0: none).
+
+    Raises:
+        ValueError: the XML does not compile (MuJoCo's message).
+    """
+    import mujoco
+
+    model = _shared_models.pop(xml, None)
+    if model is None:
+        model = mujoco.MjModel.from_xml_string(xml)
+    if keep < 1:
+        _shared_models.clear()
+        return model
+    _shared_models[xml] = model
+    while len(_shared_models) > keep:
+        _shared_models.popitem(last=False)
+    return copy.copy(model)  # mj_copyModel: bitwise the compiled model
+
+
+def clear_shared_models() -> None:
+    """Drop the process-wide pristine compiled models (envs keep their own sims)."""
+    _shared_models.clear()
+
+
+def _alive(sim) -> bool:
+    """Whether ``sim`` was not freed (robosuite's ``MjSim.free`` deletes its model and data)."""
+    return "model" in vars(sim) and "data" in vars(sim)
+
+
+def _free_sim(sim) -> None:
+    """Free ``sim`` as robosuite's ``MjSim.free`` does, minus its full ``gc.collect()``.
+
+    Dropping the offscreen render context first breaks the sim <-> context cycle, so the GL
+    context is released now (``cameras`` makes it current before it frees); refcounting frees
+    the rest.
+    """
+    for name in ("_render_context_offscreen", "data", "model"):
+        vars(sim).pop(name, None)
+
+
 class RobosuiteEnv:
     """One robosuite task behind the SimEnv protocol.
 
@@ -165,6 +240,20 @@ class RobosuiteEnv:
 
     reset_cache_size = _RESET_CACHE_SIZE
     """Seeded starts kept as snapshots (a repeated ``reset(seed)`` restores instead)."""
+
+    model_cache_size: int | None = None
+    """Sims this env keeps per XML, the current one included; None: 4, or 2 with cameras (lift:
+    about 70 MiB a sim, 330 MiB with its offscreen GL context on OSMesa). 0: no caches at all,
+    recompile on every XML change and free the old sim through robosuite (its
+    ``reset_from_xml_string``)."""
+
+    shared_model_cache_size = _SHARED_MODEL_CACHE_SIZE
+    """Pristine compiled models the process keeps per XML, for every env (0: none; lift: about
+    70 MiB each)."""
+
+    _model_sims: OrderedDict[str, _CompiledModel] | None = None
+    """XML -> compiled model, least recently used first; None (subclasses that build their own
+    env, e.g. ``LiberoEnv``, whose wrappers hard-reset it directly): no cache."""
 
     _images_on = True
     """False inside ``without_images()``: observations skip the renders."""
@@ -202,6 +291,7 @@ class RobosuiteEnv:
         self._xml: str = ""
         self._xml_source: str | None = None
         self._reset_cache: OrderedDict[int, SimState] = OrderedDict()
+        self._model_sims = OrderedDict()
         self.fast_step = bool(fast_step)
         self._fast_stepper = FastStepper()
         self.env = self._make_robosuite_env()
@@ -320,6 +410,7 @@ class RobosuiteEnv:
         return self._cached_reset(seed, self._fresh_reset)
 
     def _fresh_reset(self, seed: int | None) -> None:
+        self._before_hard_reset()
         with _numpy_seed(seed):
             self.env.reset()
         self._xml_source = None
@@ -449,7 +540,10 @@ class RobosuiteEnv:
         )
 
     def restore(self, state: SimState) -> Observation:
-        """Restore a snapshot, recompiling only if its XML differs, and return the fresh obs.
+        """Restore a snapshot and return the fresh obs.
+
+        A snapshot of another XML switches to its compiled model when cached (see
+        ``model_cache_size``), else recompiles; the same XML keeps the current model.
 
         Args:
             state: a snapshot taken by any ``RobosuiteEnv`` of the same task.
@@ -467,7 +561,98 @@ class RobosuiteEnv:
         return self.observation()
 
     def _rebuild(self, xml: str) -> None:
-        self.env.reset_from_xml_string(xml)
+        """Compile ``xml`` (``reset_from_xml_string``), through the compiled-model caches.
+
+        This env's sim of ``xml`` is switched to; otherwise one is built on a copy of the
+        process's compiled model (compiled and shared on a miss) and kept, evicting this env's
+        least recently used sim beyond ``model_cache_size``. The outgoing sim stays kept, or is
+        freed without a ``gc.collect()``.
+
+        Args:
+            xml: the exact XML to compile (after ``edit_model_xml`` where that applies).
+
+        Raises:
+            ValueError: the XML does not compile (the env keeps its current model).
+        """
+        from robosuite.utils.binding_utils import MjSim
+
+        cache = self._model_sims
+        if cache is None or self._model_cache_limit() < 1:
+            self._clear_model_cache()
+            self.env.reset_from_xml_string(xml)  # frees the old sim (and collects)
+            return
+        entry = cache.pop(xml, None)
+        if entry is not None and not _alive(entry.sim):  # freed behind our back
+            entry = None
+        if entry is None:
+            sim = MjSim(_compiled_copy(xml, self.shared_model_cache_size))
+            model = sim.model
+            entry = _CompiledModel(sim, model.body_pos.copy(), model.body_quat.copy())
+        cache[xml] = entry  # before the detach: a rebuild of the current XML keeps its sim
+        self._detach_sim()
+        self._switch_sim(entry)
+        self._xml = xml
+        while len(cache) > self._model_cache_limit():
+            _free_sim(cache.popitem(last=False)[1].sim)
+
+    def _model_cache_limit(self) -> int:
+        """``model_cache_size``, or its default (fewer with cameras: GL contexts are large)."""
+        if self.model_cache_size is not None:
+            return int(self.model_cache_size)
+        return _MODEL_CACHE_SIZE_CAMERAS if self.cameras else _MODEL_CACHE_SIZE
+
+    def _switch_sim(self, entry: _CompiledModel) -> None:
+        """``reset_from_xml_string`` on an already compiled sim (``env.sim`` detached: None).
+
+        ``close()`` (the viewer; the old sim is already detached), ``deterministic_reset``,
+        ``_initialize_sim`` minus the compile (``forward``, ``initialize_time``), ``reset()``
+        (``mj_resetData``, robots and controllers rebuilt, observables rebound), with the
+        sim's compiled body poses written back first (Door / PickPlace place bodies through
+        ``model.body_pos``, restores write snapshot poses).
+        """
+        env, sim = self.env, entry.sim
+        env._destroy_viewer()
+        sim.model.body_pos[:] = entry.body_pos
+        sim.model.body_quat[:] = entry.body_quat
+        env.deterministic_reset = True
+        try:
+            env.sim = sim
+            sim.forward()
+            env.initialize_time(env.control_freq)
+            env.reset()
+        finally:
+            env.deterministic_reset = False
+
+    def _detach_sim(self) -> None:
+        """Take the current sim out of robosuite's hands before it would free it.
+
+        A cached sim stays in the cache; any other (built by ``robosuite.make`` or a hard
+        reset: the body poses its compile gave are gone) is freed without a ``gc.collect()``.
+        No-op without the cache (robosuite frees it as it always did).
+        """
+        cache, env = self._model_sims, self.env
+        if cache is None or self._model_cache_limit() < 1 or env.sim is None:
+            return
+        entry = cache.get(self._xml)
+        if entry is None or entry.sim is not env.sim:
+            _free_sim(env.sim)
+        env.sim = None
+
+    def _before_hard_reset(self) -> None:
+        """``_detach_sim`` before ``env.reset()`` when that reset compiles a new sim."""
+        if self.env.hard_reset and not self.env.deterministic_reset:
+            self._detach_sim()
+
+    def _clear_model_cache(self) -> None:
+        """Free every cached sim but the current one (robosuite frees that one)."""
+        cache = self._model_sims
+        if not cache:
+            return
+        current = getattr(self.env, "sim", None)
+        for entry in cache.values():
+            if entry.sim is not current:
+                _free_sim(entry.sim)
+        cache.clear()
 
     def _get_extras(self) -> dict[str, np.ndarray]:
         env, robot = self.env, self.robot
@@ -582,6 +767,7 @@ class RobosuiteEnv:
             ValueError: the XML does not compile (robosuite / MuJoCo's message), or ``flat``
                 does not fit the compiled model.
         """
+        self._before_hard_reset()
         with _numpy_seed(0):
             self.env.reset()
         self._rebuild(self.env.edit_model_xml(model_xml))
@@ -672,10 +858,11 @@ class RobosuiteEnv:
         }
 
     def close(self) -> None:
-        """Release the simulator."""
+        """Release the simulator and every cached compiled model."""
         if getattr(self, "_fast_stepper", None) is not None:
             self._fast_stepper.clear()
         if getattr(self, "env", None) is not None:
+            self._clear_model_cache()
             self.env.close()
             self.env = None
 
