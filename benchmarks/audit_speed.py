@@ -19,8 +19,10 @@ policy behaviour-cloned briefly on separate scripted train demos. The jobs are t
   The batches are cut from the ``audit_jobs`` order (``run_jobs``' default, the app's before
   model lanes) or, ``+ model lanes`` (the app's audit default since), the same jobs regrouped
   so that env i keeps to one demo's model (``rollout.model_lanes``): lift samples its cube
-  size when the model is built, so every restore of another demo's snapshot recompiles the
-  model.
+  size when the model is built, so every restore of another demo's snapshot switches the
+  model (a recompile before issue 20; since, mostly a switch to a cached sim or a copy of a
+  model another env compiled: ``RobosuiteEnv`` keeps compiled models, see
+  ``benchmarks/restore_cache.py``).
 
 Both run the same ``start_env`` / ``step_env`` / ``run_batch`` code: the naive env's ``restore``
 of a candidate snapshot is the prefix replay (checked to land on the snapshot's MuJoCo state,
@@ -144,7 +146,10 @@ class TimedBackend:
 
 
 def _count_rebuilds(env) -> dict:
-    """Count and time ``env``'s model recompiles (a restore of another model's snapshot)."""
+    """Count and time ``env``'s model switches (a restore of another model's snapshot).
+
+    A switch is a recompile only on a model-cache miss (``RobosuiteEnv._rebuild``).
+    """
     stats = {"n": 0, "s": 0.0}
     rebuild = env._rebuild
 
