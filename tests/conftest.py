@@ -23,6 +23,19 @@ def _test_cache() -> str:
 os.environ.setdefault("CREST_TRAIN_CACHE", _test_cache())
 
 
+@pytest.fixture(autouse=True)
+def _wandb_environ_kept():
+    """Undo a test's ``WANDB_*`` environment changes (the in-process wandb logger sets
+    ``WANDB_DATA_DIR`` for its process; a later CLI test in the same worker would inherit it and
+    stage its artifacts in the earlier test's directory)."""
+    saved = {k: v for k, v in os.environ.items() if k.startswith("WANDB_")}
+    yield
+    for k in [k for k in os.environ if k.startswith("WANDB_")]:
+        if k not in saved:
+            del os.environ[k]
+    os.environ.update(saved)
+
+
 @pytest.fixture(scope="session")
 def offscreen_gl() -> None:
     """Skip when no offscreen GL context can be made (MUJOCO_GL=egl with a GPU, or libosmesa6)."""

@@ -1,7 +1,7 @@
 """The rooms' import rules, read from every module's AST (function-level imports included).
 
 Layers, lowest first: a module may import its own package and any lower layer, never a higher
-one, and packages of one layer do not import each other. ``config``, ``errors`` and
+one, and packages of one layer do not import each other. ``config``, ``errors``, ``faults`` and
 ``registry`` import nothing of the library. No module-level import cycle, except a package
 importing its own submodules (a registry's ``__init__`` loading the modules that register).
 """
@@ -16,7 +16,7 @@ import crest_train
 ROOT = Path(crest_train.__file__).parent
 
 LAYERS = [
-    {"errors", "registry", "config"},
+    {"errors", "registry", "config", "faults"},
     {"envs"},
     {"tasks"},
     {"states"},
@@ -30,7 +30,7 @@ LAYERS = [
     {"__main__"},
 ]
 RANK = {room: i for i, rooms in enumerate(LAYERS) for room in rooms}
-STANDALONE = {"errors", "registry", "config"}
+STANDALONE = {"errors", "registry", "config", "faults"}
 
 
 def _module(path: Path) -> str:

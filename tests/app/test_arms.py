@@ -80,7 +80,7 @@ def test_arms_branch_from_one_base_and_resume(tmp_path):
     assert (ckpts / "1_dart_twin").stat().st_mtime_ns == mtime  # round 1 reloaded, not retrained
 
 
-@pytest.mark.slow
+@pytest.mark.long  # out of CI since the #19 fault suite (run with -m long)
 def test_multirun_collects_the_runs(tmp_path):
     sweep = tmp_path / "sweep"
     proc = _run(["algo=dart,bc", f"hydra.sweep.dir={sweep}"], timeout=1200, flags=["-m"])

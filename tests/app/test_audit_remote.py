@@ -45,7 +45,7 @@ def audited_checkpoint(tmp_path_factory):
     return ckpt, local
 
 
-@pytest.mark.slow
+@pytest.mark.long  # out of CI since the #19 fault suite (run with -m long)
 def test_served_checkpoint_audits_like_in_process(tmp_path, audited_checkpoint):
     from crest_train.policies.serve import start_server
 
@@ -59,7 +59,7 @@ def test_served_checkpoint_audits_like_in_process(tmp_path, audited_checkpoint):
     assert policies == {f"remote@{server.url}"}
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_checkpoint_served_in_oft_convention_audits_like_in_process(tmp_path, audited_checkpoint):
     from crest_train.policies.serve import start_server
 

@@ -38,7 +38,7 @@ def _as_here(command: str) -> list[str]:
     return [sys.executable, *words[1:]]
 
 
-@pytest.mark.slow
+@pytest.mark.long  # ~3 min: out of CI since the #19 fault suite (run with -m long)
 def test_external_stage_then_reaudit_joins_the_comparison(tmp_path):
     from crest_train.policies import ZeroPolicy
     from crest_train.policies.serve import start_server
