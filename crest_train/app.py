@@ -44,7 +44,7 @@ from crest_train.provenance import (
     save_config,
     stage_name,
 )
-from crest_train.taskrun import TaskRun, images_off, make_task_env, task_view
+from crest_train.taskrun import TaskRun, make_task_env, task_view
 
 
 class Runner:
@@ -200,11 +200,9 @@ class Runner:
 
         for tr in self.tasks.values():
             demos = {d.name: d for d in tr.audit_demos}
-            with images_off(tr.env0):  # experts act: no images needed
-                for kind in self.cfg.audit.oracles:
-                    run_oracle(
-                        tr.env0, tr.plan, demos, self.writer, self.common, kind, self.progress
-                    )
+            pool = tr.env_pool(setup=True)  # experts act: no images (``audit.phases._quiet``)
+            for kind in self.cfg.audit.oracles:
+                run_oracle(pool, tr.plan, demos, self.writer, self.common, kind, self.progress)
             self._done_with(tr)
 
     def base_policies(self) -> dict:
@@ -221,7 +219,7 @@ class Runner:
                 t,
                 tr.train_demos,
                 tr.dir,
-                lambda tr=tr: tr.envs,
+                lambda tr=tr: tr.rollout_envs(self.cfg.audit),
                 self.progress,
                 view=tr.view,
                 instruction=tr.instruction(),

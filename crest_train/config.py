@@ -256,12 +256,17 @@ class AuditConfig:
     against the base (Tango's score bound) is <= clean_margin, or its R_0 did not fall; rises
     never fail. With no changed state the bound is z^2 / (n + z^2): 0.05 needs >= 52 states."""
     n_envs: int = 8
-    executor: str = "serial"
-    """Where audit rollouts step: ``serial`` (this process), ``process`` (``n_workers``
-    worker processes) or ``ray`` (Ray actors; ``ray_address`` or a local ``ray.init``). The
-    policy always acts in this process on the whole batch, so every executor gives the same
-    rows."""
-    n_workers: int = 2
+    executor: str = "auto"
+    """Where every phase's envs step (verification, official starts, oracles, the audit, the
+    stages' collection): ``auto`` (the default: ``process`` on a machine with more than one
+    core, else ``serial``), ``serial`` (this process), ``process`` (``n_workers`` worker
+    processes) or ``ray`` (Ray actors; ``ray_address`` or a local ``ray.init``). A policy
+    acts in this process on the whole ``n_envs`` batch (the scripted expert of
+    ``policy=expert`` beside its env, in the worker), so every executor gives the same rows
+    and stage data."""
+    n_workers: int = 0
+    """Worker processes / Ray actors (at most ``n_envs``); 0: one per core of this machine
+    (``os.sched_getaffinity``)."""
     ray_address: str | None = None
     """The Ray cluster ``executor=ray`` connects to (``ray.init(address=...)``): ``auto`` (the
     one ``ray start`` started on this machine) or ``<head ip>:6379`` (its GCS); ``ray://...``
@@ -318,7 +323,7 @@ class AuditConfig:
             f"is a fraction in [0, 1), got {self.clean_margin}",
         )
         check(self.n_envs >= 1, "audit.n_envs", f"must be >= 1, got {self.n_envs}")
-        check(self.n_workers >= 1, "audit.n_workers", f"must be >= 1, got {self.n_workers}")
+        check(self.n_workers >= 0, "audit.n_workers", f"must be >= 0, got {self.n_workers}")
         check(
             self.horizon_mode in ("remaining", "full"),
             "audit.horizon_mode",
@@ -536,12 +541,6 @@ class Config:
                 f"arm '{arm.name}' names twin '{arm.twin}', which is not an arm of {names}",
             )
         self._vision_default()
-        check(
-            self.policy.type != "expert" or self.audit.executor == "serial",
-            "audit.executor",
-            f"policy 'expert' reads the envs it acts in: use audit.executor=serial, not "
-            f"'{self.audit.executor}'",
-        )
 
     def _vision_default(self) -> None:
         """With cameras, the default policy (``crest_mlp``, no overrides) is the vision preset.

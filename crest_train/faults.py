@@ -10,11 +10,16 @@ checks it ends where an uninterrupted run does.
 The points (names are stable; counts are per process, so a resumed run counts afresh):
 
 - ``demos.saved``: ``datasets.prepare.prepare_demos``, a scripted demo file just written.
-- ``verify.state``: ``states.candidates.judge``, before a candidate state is judged (every
-  run verifies its audit split, then its train split, again).
+- ``verify.state``: after each candidate state's verdict, in the run's process
+  (``states.candidates.verify``, or ``audit.phases.verified_set_on`` as a pooled round
+  comes back; every run verifies its audit split, then its train split, again).
 - ``bc.step``: ``policies.bc.train_bc``, after an optimizer step of a base policy's BC.
 - ``finetune.step``: the same loop when a stage fine-tunes (``stage`` ends "fine-tuning").
-- ``collect.episode``: ``algos.resets.ResetStage.collect``, after each episode (kept or not).
+- ``collect.episode``: ``algos.resets.ResetStage.collect``, after each episode (kept or not),
+  in the run's process.
+
+Env workers (``audit.executor``) never fire a point (``disable``, called as a worker starts):
+the points count the run's own progress, which the run's process sees.
 - ``stage.saved``: ``app.Runner._stage_task``, a stage's ``.data.npz`` and ``.budget.json``
   written, its checkpoint not yet.
 - ``checkpoint.written``: ``policies.checkpoint.atomic_dir``, the temporary directory written
@@ -48,6 +53,12 @@ def _parse(value: str | None) -> tuple[str, int] | None:
 
 _TARGET = _parse(os.environ.get(ENV_VAR))
 _calls = 0
+
+
+def disable() -> None:
+    """Make every point inert in this process (an env worker's)."""
+    global _TARGET
+    _TARGET = None
 
 
 def point(name: str) -> None:

@@ -7,6 +7,7 @@ a step; the parts themselves are built by the rooms that own them (``datasets.pr
 
 from __future__ import annotations
 
+import functools
 import json
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -166,7 +167,10 @@ class TaskRun:
     """A user's demo file replayed before the split (``datasets.prepare.replay_check``'s
     summary: demos, succeeded, excluded, max deviation); empty for our own demos."""
     pool: object = None
-    """The audit's env pool (``audit.executor`` other than serial), built on first use."""
+    """The run's env pool (``audit.executor`` resolved to other than serial), built on first
+    use; every phase's envs step there."""
+    audit_cfg: AuditConfig | None = None
+    """The run's audit config (executor, ``n_envs``, workers), set by ``prepare``."""
     _envs: list = field(default_factory=list)
 
     def _ensure(self, n: int) -> list:
@@ -184,16 +188,43 @@ class TaskRun:
         """The first in-process env (setup, oracles, official starts); builds only it."""
         return self._ensure(1)[0]
 
-    def rollout_envs(self, a: AuditConfig) -> object:
-        """Where audit rollouts step: the in-process envs, or the executor's pool."""
-        if a.executor == "serial":
+    def _executor(self, a: AuditConfig | None = None) -> tuple[str, int]:
+        from crest_train.audit.executor import resolve_executor
+
+        a = a or self.audit_cfg or AuditConfig()
+        return resolve_executor(a.executor, a.n_workers, a.n_envs)
+
+    def rollout_envs(self, a: AuditConfig | None = None) -> object:
+        """Where audit rollouts step: the in-process envs (a list), or the executor's pool."""
+        a = a or self.audit_cfg or AuditConfig()
+        name, n_workers = self._executor(a)
+        if name == "serial":
             return self.envs
         if self.pool is None:
             from crest_train.audit.executor import make_env_pool
 
             kw = {"init_kwargs": {"address": a.ray_address}} if a.ray_address else {}
-            self.pool = make_env_pool(a.executor, self.make_env, a.n_envs, a.n_workers, **kw)
+            self.pool = make_env_pool(name, self.make_env, a.n_envs, n_workers, **kw)
+            self.pool.task = self.task  # an expert built on the pool reads its task
         return self.pool
+
+    def env_pool(self, setup: bool = False) -> object:
+        """The rollout envs behind the pool interface (``apply``, ``pool_map``).
+
+        Serial: this process's envs (``setup``: the first only, so verification builds no
+        more); otherwise the executor's pool.
+        """
+        from crest_train.audit.executor import InProcessEnvs
+
+        envs = self.rollout_envs()
+        if isinstance(envs, list):
+            envs = InProcessEnvs([self.env0] if setup else envs)
+            envs.task = self.task
+        return envs
+
+    def stage_pool(self) -> object:
+        """Where a stage's collection episodes run (``algos.base.StageContext.pool``)."""
+        return self.env_pool()
 
     def check_view(self) -> None:
         """Build the first env now: a camera the task lacks stops before any rollout.
@@ -240,15 +271,11 @@ class TaskRun:
         Raises:
             RuntimeError: no audit (or, with stages, no train) candidate passed the filter.
         """
+        from crest_train.audit.phases import official_starts_on, verified_set_on
         from crest_train.datasets.prepare import prepare_demos
-        from crest_train.states.verified import (
-            official_starts,
-            verdict_counts,
-            verdict_entries,
-            verified_set,
-        )
+        from crest_train.states.verified import verdict_counts, verdict_entries
 
-        a = cfg.audit
+        a = self.audit_cfg = cfg.audit
         self.train_demos, self.audit_demos = prepare_demos(
             cfg.demos,
             self.task,
@@ -262,21 +289,20 @@ class TaskRun:
             self.train_demos = self.demos_with_images(cfg, progress)
         self.n_envs = a.n_envs
         env0 = self.env0
-        with images_off(env0):  # the expert verifies: no policy reads these observations
-            cands, verdicts, kept = verified_set(
-                env0, self.audit_demos, a.phases, a.zero_steps, progress, a.construction
+        pool = self.env_pool(setup=True)  # the expert verifies: no images (``phases._quiet``)
+        cands, verdicts, kept = verified_set_on(
+            pool, self.audit_demos, a.phases, a.zero_steps, progress, a.construction
+        )
+        if cfg.stages:  # the train split's verified states are the stages' reset states
+            _, _, self.resets = verified_set_on(
+                pool, self.train_demos, a.phases, a.zero_steps, progress
             )
-            if cfg.stages:  # the train split's verified states are the stages' reset states
-                _, _, self.resets = verified_set(
-                    env0, self.train_demos, a.phases, a.zero_steps, progress
-                )
         if not kept:
             raise RuntimeError(f"{self.task}: no audit candidate passed the validity filter")
         if cfg.stages and not self.resets:
             raise RuntimeError(f"{self.task}: no train candidate passed the validity filter")
         self.plan = _plan(a, kept, env0.horizon)
-        with images_off(env0):
-            self.starts = official_starts(env0, a.official_starts, a.official_seed)
+        self.starts = official_starts_on(pool, env0, a.official_starts, a.official_seed)
         self.counts = {**verdict_counts(verdicts), "train_verified": len(self.resets)}
         self.entries = verdict_entries(env0, cands, verdicts)
 
@@ -306,9 +332,12 @@ class TaskRun:
         from crest_train.states.verified import verdict_counts
         from crest_train.tasks import make_expert
 
-        cands = harvest(self.envs, policy, self.starts, a.phases, self.envs[0].horizon)
-        verifier = ScriptedPolicy(lambda: make_expert(self.task), self.envs, "scripted_expert")
-        verdicts = verify_reached(self.envs, verifier, cands, a.buffer_steps, a.zero_steps)
+        envs = self.env_pool()
+        cands = harvest(envs, policy, self.starts, a.phases, self.env0.horizon)
+        verifier = ScriptedPolicy(
+            functools.partial(make_expert, self.task), envs, "scripted_expert"
+        )
+        verdicts = verify_reached(envs, verifier, cands, a.buffer_steps, a.zero_steps)
         kept = [c for c, v in zip(cands, verdicts, strict=True) if v.verified]
         self.reached = replace(
             self.plan, states=kept, split="policy_reached", kind="policy_reached"

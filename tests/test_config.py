@@ -55,7 +55,8 @@ def test_experiment_presets_differ():
         ("audit.horizon_mode=long", "audit.horizon_mode: must be remaining or full"),
         ("task.name=foo", "known: .*suite_default"),
         ("audit.construction=teleport", "unknown audit.construction 'teleport'; known: inj"),
-        ("audit.executor=cluster", "unknown audit.executor 'cluster'; known: process, ray"),
+        ("audit.executor=cluster", "unknown audit.executor 'cluster'; known: auto, process"),
+        ("audit.n_workers=-1", "audit.n_workers: must be >= 0"),
         ("demos.path=/nonexistent/demos.hdf5", "demos.path: no file at '/nonexistent/"),
         ("policy.checkpoint=/nonexistent/%task%", "policy.checkpoint: no checkpoint at"),
         ("algo.expert=oracle", "unknown algo.expert 'oracle'; known: corrective, scripted"),
@@ -71,10 +72,6 @@ def test_experiment_presets_differ():
         ("algo.name=dagger", "algo.name: 'dagger' is configured by DaggerConfig"),
         ("algo.reset_sigma_dist=gamma", "unknown algo.reset_sigma_dist 'gamma'"),
         ("algo=residual_rl algo.curriculum_threshold=2", "algo.curriculum_threshold: must be in"),
-        (
-            "policy=expert stages=0 audit.executor=process",
-            "audit.executor: policy 'expert' reads the envs it acts in",
-        ),
     ],
 )
 def test_bad_values_fail_with_field_name(override, message):

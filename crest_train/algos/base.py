@@ -7,7 +7,7 @@ shared, so every algo spends its gradient budget the same way.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ class StageContext:
         policy: the current policy (a ``LeRobotPolicy``), fine-tuned in place.
         resets: verified states of the TRAIN split (never the audit split).
         make_env: builds a fresh env of the task.
+        pool: where the episodes run (see the attribute).
         expert: closed-loop labeller with ``reset()`` and ``action(env) -> (7,)``.
         demo_data: the BC dataset of the train demos: the policy's observation keys
             (``demo_keys``: state keys float32 (N, D), camera images uint8 (N, H, W, 3)),
@@ -51,6 +52,10 @@ class StageContext:
     round: int = 1
     previous: dict[str, np.ndarray] | None = None
     fragility: dict[str, float] | None = None
+    pool: object = None
+    """Where the stage's episodes run: the run's env pool (``audit.executor``: envs of this
+    process, worker processes or Ray actors; ``audit.n_envs`` episodes side by side); None:
+    one env of ``make_env``, one episode at a time."""
     train_demos: list = field(default_factory=list)
     """The train split's demos (``algo.finetune=external`` exports them with the new data)."""
     instruction: str = ""
@@ -179,7 +184,8 @@ def stage_context(
             at_phases(run.resets, algo.reset_phases), run.train_demos, algo
         ),
         make_env=run.make_env,
-        expert=LABELLERS.get(algo.expert)(run.task, run.train_demos),
+        # the labeller travels to the env workers: the demos without their observations
+        expert=LABELLERS.get(algo.expert)(run.task, [replace(d, obs={}) for d in run.train_demos]),
         demo_data=bc_arrays(run.train_demos, demo_keys(policy)),
         seed=seed + 1000 * i,
         progress=progress,
@@ -191,6 +197,7 @@ def stage_context(
         stage_name=f"{i}_{arm}",
         run_dir=run_dir,
         command=command,
+        pool=run.stage_pool() if hasattr(run, "stage_pool") else None,
     )
     if algo.fragility_weighted:
         ctx.fragility = task_fragility(rows_path, run.task, parent)

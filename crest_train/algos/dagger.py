@@ -14,7 +14,6 @@ import numpy as np
 
 from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
-from crest_train.audit.rollout import stack_obs
 from crest_train.config import AlgoConfig, check
 
 
@@ -57,18 +56,17 @@ class DAgger(ResetStage):
         super().__init__(cfg)
         self.schedule = schedule or beta_schedule(cfg.beta, cfg.beta_decay)
 
-    def start_episode(self, ctx) -> None:
-        """Fresh learner state (action queue) for the episode; the round's beta."""
-        ctx.policy.reset(1)
-        self._beta = self.schedule(max(1, ctx.round))
+    def rule_params(self, ctx) -> dict:
+        """The round's beta."""
+        return {"beta": self.schedule(max(1, ctx.round))}
 
-    def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def step_rule(env, expert, learner, rng, params) -> tuple[np.ndarray, np.ndarray]:
         """Label = expert; executed = expert with probability beta, else the learner.
 
-        The learner sees the observation as a batch of one (``stack_obs``: state keys float32
-        (1, D), camera images uint8 (1, H, W, 3), the images the stage's env rendered).
+        The learner acted on the batch of the pool's envs (state keys float32 (B, D), camera
+        images uint8 (B, H, W, 3), the images the stage's envs rendered).
         """
-        label = np.asarray(ctx.expert.action(env), dtype=np.float64)
-        learner = ctx.policy.act(stack_obs([obs]))[0]
-        use_expert = rng.random() < self._beta
+        label = np.asarray(expert.action(env), dtype=np.float64)
+        use_expert = rng.random() < params["beta"]
         return (label if use_expert else np.asarray(learner, np.float64)), label

@@ -42,9 +42,14 @@ class DART(ResetStage):
     name = "dart"
     config = DartConfig
 
-    def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
+    def rule_params(self, ctx) -> dict:
+        """The injected noise's std."""
+        return {"action_noise": float(self.cfg.action_noise)}
+
+    @staticmethod
+    def step_rule(env, expert, learner, rng, params) -> tuple[np.ndarray, np.ndarray]:
         """The expert's clean label; executed with N(0, action_noise^2) on the arm dims."""
-        label = np.asarray(ctx.expert.action(env), dtype=np.float64)
+        label = np.asarray(expert.action(env), dtype=np.float64)
         executed = label.copy()
-        executed[:-1] += rng.normal(0.0, self.cfg.action_noise, size=label.size - 1)
+        executed[:-1] += rng.normal(0.0, params["action_noise"], size=label.size - 1)
         return executed, label

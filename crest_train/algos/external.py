@@ -220,7 +220,7 @@ def train_external(stage, ctx) -> tuple[dict, dict, dict[str, np.ndarray]]:
         recorders.append(env)
         return env
 
-    new, budget = stage.collect(replace(ctx, make_env=make_env))
+    new, budget = stage.collect(replace(ctx, make_env=make_env, pool=None))  # one recorded env
     if not new or not new["action"].size:
         raise ValueError(f"{name}: the stage collected no episode to export")
     if len(recorders) != 1:

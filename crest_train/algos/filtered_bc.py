@@ -14,7 +14,6 @@ import numpy as np
 
 from crest_train.algos import ALGOS
 from crest_train.algos.resets import ResetStage
-from crest_train.audit.rollout import stack_obs
 from crest_train.config import AlgoConfig, non_negative
 
 
@@ -41,16 +40,16 @@ class FilteredBC(ResetStage):
     expert_labels = False
     policy_acts = True
 
-    def start_episode(self, ctx) -> None:
-        """Fresh policy state (action queue) for the episode."""
-        ctx.policy.reset(1)
+    def rule_params(self, ctx) -> dict:
+        """The exploration noise's std."""
+        return {"action_noise": float(self.cfg.action_noise)}
 
-    def step_action(self, ctx, env, obs, rng) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def step_rule(env, expert, learner, rng, params) -> tuple[np.ndarray, np.ndarray]:
         """The policy's action (+ exploration noise on the arm dims), recorded as executed."""
-        a = ctx.policy.act(stack_obs([obs]))[0]
-        executed = np.asarray(a, np.float64).copy()
-        if self.cfg.action_noise:
-            executed[:-1] += rng.normal(0.0, self.cfg.action_noise, size=executed.size - 1)
+        executed = np.asarray(learner, np.float64).copy()
+        if params["action_noise"]:
+            executed[:-1] += rng.normal(0.0, params["action_noise"], size=executed.size - 1)
         executed = np.clip(executed, -1.0, 1.0)
         return executed, executed
 

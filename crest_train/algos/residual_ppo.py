@@ -180,6 +180,129 @@ class ResidualEnv(EnvBase):
         """No-op: every draw comes from ``stable_seed(seed, ...)`` generators."""
 
 
+def _pooled_obs(env, slot: dict, arg) -> dict:
+    return env.observation()
+
+
+def _pooled_reset(env, slot: dict, arg) -> dict:
+    state, family, sigma, seed = arg
+    env.restore(state)
+    if sigma > 0:
+        PERTURBATIONS.get(family)(env, sigma, np.random.default_rng(seed))
+    return env.observation()
+
+
+def _pooled_step(env, slot: dict, action: np.ndarray) -> tuple[dict, bool]:
+    obs = env.step(action)
+    return obs, bool(env.success())
+
+
+class PooledResidualEnv(EnvBase):
+    """:class:`ResidualEnv` over the B envs of an env pool (torchrl env, batch size ``(B,)``).
+
+    The envs live where the run's executor keeps them (this process, worker processes, Ray
+    actors); the frozen base policy acts here on the (B, ...) batch of their observations and
+    the executed actions step them side by side. Episode ``e`` (numbered in the order the envs
+    reset: all B at the start, then each env when its episode ends, in env order) is reset
+    ``e % len(resets)`` perturbed with ``stable_seed(seed, "residual_rl", e, "reset")``, as in
+    :class:`ResidualEnv`; the rows depend on B (the collector's batches interleave B
+    episodes), never on the executor.
+    """
+
+    def __init__(self, pool, base, resets, cfg, curriculum: SigmaCurriculum, seed: int, scale):
+        n = len(pool)
+        super().__init__(device="cpu", batch_size=(n,))
+        self.pool, self.base, self.resets, self.cfg = pool, base, list(resets), cfg
+        self.curriculum, self.seed, self.scale = curriculum, seed, float(scale)
+        self.obs_keys, self.outcomes, self.episodes = OBS_KEYS, [], 0
+        first = pool.apply(_pooled_obs, [(0, None)])[0]
+        self._obs = [first] * n
+        self._sigma, self._t, self._horizon = [0.0] * n, [0] * n, [0] * n
+        obs_dim = concat_obs(first).shape[-1]
+        self.observation_spec = Composite(
+            observation=Unbounded((n, obs_dim), dtype=torch.float32), shape=(n,)
+        )
+        self.action_spec = Unbounded((n, 7), dtype=torch.float32)
+        self.reward_spec = Unbounded((n, 1), dtype=torch.float32)
+        flag = Categorical(2, (n, 1), dtype=torch.bool)
+        self.full_done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,)
+        )
+
+    def pop_outcomes(self) -> list[tuple[float, bool]]:
+        """The finished episodes' (sigma, success) since the last call, then clears them."""
+        out, self.outcomes = self.outcomes, []
+        return out
+
+    def _observation(self) -> torch.Tensor:
+        return torch.as_tensor(np.stack([concat_obs(o, self.obs_keys) for o in self._obs]))
+
+    def _reset(self, tensordict=None, **kwargs) -> TensorDict:
+        """Reset the envs the ``_reset`` mask names (all without one), in env order."""
+        n = len(self.pool)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        ids = list(range(n)) if mask is None else [int(i) for i in torch.nonzero(mask.reshape(n))]
+        items = []
+        for i in ids:
+            ep = self.episodes
+            self.episodes += 1
+            cand = self.resets[ep % len(self.resets)]
+            self._sigma[i], self._t[i] = self.curriculum.sigma, 0
+            self._horizon[i] = cand.remaining + self.cfg.buffer_steps
+            seed = stable_seed(self.seed, "residual_rl", ep, "reset")
+            items.append((i, (cand.state, self.cfg.reset_family, self._sigma[i], seed)))
+        for i, obs in zip(ids, self.pool.apply(_pooled_reset, items), strict=True):
+            self._obs[i] = obs
+        if len(ids) == n:
+            self.base.reset(n)
+        else:
+            self.base.reset_envs(ids)
+        flag = torch.zeros(n, 1, dtype=torch.bool)
+        return TensorDict(
+            {
+                "observation": self._observation(),
+                "done": flag,
+                "terminated": flag.clone(),
+                "truncated": flag.clone(),
+            },
+            batch_size=(n,),
+        )
+
+    def _step(self, tensordict) -> TensorDict:
+        """Execute ``clip(base + scale * residual, -1, 1)`` in every env; rewards and flags."""
+        n = len(self.pool)
+        residual = tensordict["action"].detach().cpu().numpy().astype(np.float64)
+        batch = {
+            k: np.stack([np.asarray(o[k], np.float32) for o in self._obs]) for k in self._obs[0]
+        }
+        base = np.asarray(self.base.act(batch), np.float64)
+        executed = np.clip(base + self.scale * residual, -1.0, 1.0)
+        results = self.pool.apply(_pooled_step, [(i, executed[i]) for i in range(n)])
+        success, truncated = [], []
+        for i, (obs, ok) in enumerate(results):
+            self._obs[i] = obs
+            self._t[i] += 1
+            cut = not ok and self._t[i] >= self._horizon[i]
+            if ok or cut:
+                self.outcomes.append((self._sigma[i], ok))
+            success.append(ok)
+            truncated.append(cut)
+        s, tr = torch.tensor(success).reshape(n, 1), torch.tensor(truncated).reshape(n, 1)
+        return TensorDict(
+            {
+                "observation": self._observation(),
+                "reward": s.to(torch.float32),
+                "done": s | tr,
+                "terminated": s,
+                "truncated": tr,
+            },
+            batch_size=(n,),
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        """No-op: every draw comes from ``stable_seed(seed, ...)`` generators."""
+
+
 def build_actor(net: ResidualNet, action_spec):
     """The torchrl Gaussian actor over residuals around ``net`` (loc, scale)."""
     from torchrl.modules import IndependentNormal, ProbabilisticActor
@@ -234,8 +357,16 @@ def initial_policy(cfg, ctx: StageContext) -> ResidualPolicy:
     return ResidualPolicy(ctx.policy, net, cfg.residual_scale)
 
 
-def make_residual_env(cfg, ctx: StageContext, policy: ResidualPolicy, curriculum) -> ResidualEnv:
-    """The residual env over a fresh simulator from ``ctx.make_env`` and ``policy``'s base."""
+def make_residual_env(cfg, ctx: StageContext, policy: ResidualPolicy, curriculum):
+    """The residual env: over the run's env pool, or over a fresh simulator.
+
+    ``ctx.pool`` set: :class:`PooledResidualEnv` on its envs; else :class:`ResidualEnv` on
+    ``ctx.make_env()``.
+    """
+    if ctx.pool is not None:
+        return PooledResidualEnv(
+            ctx.pool, policy.base, ctx.resets, cfg, curriculum, ctx.seed, policy.scale
+        )
     return ResidualEnv(
         ctx.make_env(), policy.base, ctx.resets, cfg, curriculum, ctx.seed, policy.scale
     )
@@ -289,7 +420,8 @@ def _train(cfg, ctx: StageContext, policy: ResidualPolicy) -> tuple[dict, dict]:
         curriculum.update(i, done)
         t0 = time.perf_counter()
     collector.shutdown()
-    env.sim.close()
+    if isinstance(env, ResidualEnv):
+        env.sim.close()  # a pool's envs stay the run's
     return _report(stats, losses, outcomes, curriculum)
 
 

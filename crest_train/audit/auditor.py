@@ -269,7 +269,8 @@ def run_oracle(
     closed loop for the job's horizon.
 
     Args:
-        env: any env of the task (restored per job).
+        env: any env of the task (restored per job), or an env pool (the jobs spread over
+            its workers: ``audit.phases.oracle_rows_on``; the same rows).
         plan: the audit plan whose states, sigmas and seeds the oracle covers.
         demos: demo name -> Demo.
         writer: the run's rows file; keys already written are skipped.
@@ -289,6 +290,11 @@ def run_oracle(
         return writer.has(job_row_key(j, common, horizon))
 
     todo = [j for j in oracle_jobs(plan, kind) if not done(j)]
+    if hasattr(env, "apply"):  # an env pool (or this process's envs behind its interface)
+        from crest_train.audit.phases import oracle_rows_on
+
+        outs = oracle_rows_on(env, todo, demos, ks, kind, progress)
+        return writer.append([{**o, **common} for o in outs])
     trackers: dict = {}
     rows = []
     for j in tqdm(todo, desc=kind.replace("_", " "), disable=not progress, leave=False):

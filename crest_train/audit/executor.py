@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import sys
 import traceback
@@ -36,6 +38,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from crest_train.audit.rollout import (
     EnvBackend,
@@ -50,6 +53,8 @@ from crest_train.audit.rollout import (
 from crest_train.envs.base import SimEnv, SimState
 from crest_train.registry import Registry
 
+log = logging.getLogger(__name__)
+
 EXECUTORS: Registry = Registry("executor")
 """Executor name -> ``pool(make_env, n_envs, n_workers, **kwargs)`` (``make_env_pool``)."""
 
@@ -60,12 +65,14 @@ _POLL_S = 1.0
 __all__ = [
     "EXECUTORS",
     "EnvPool",
+    "InProcessEnvs",
     "RayEnvPool",
     "SerialEnvPool",
     "WorkerDied",
     "WorkerEnvs",
     "WorkerError",
     "make_env_pool",
+    "pool_map",
 ]
 
 
@@ -100,6 +107,38 @@ def _writeable(job: Job) -> Job:
     return dataclasses.replace(job, start=start)
 
 
+@dataclasses.dataclass
+class _Raised:
+    """An exception an ``apply`` function raised in a worker, carried back to be re-raised."""
+
+    exc: BaseException
+    tb: str
+
+
+def _apply_caught(fn: Callable, env: SimEnv, slot: dict, arg: Any) -> Any:
+    try:
+        return fn(env, slot, arg)
+    except Exception as exc:
+        tb = traceback.format_exc()
+        try:
+            pickle.dumps(exc)
+        except Exception:  # an exception that does not pickle travels as its text
+            exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+        return _Raised(exc, tb)
+
+
+def _unwrap(results: list) -> list:
+    """Results of ``apply``; the first carried exception is raised.
+
+    The worker's traceback is attached to it as a note.
+    """
+    for r in results:
+        if isinstance(r, _Raised):
+            r.exc.add_note(f"raised in an env worker:\n{r.tb}")
+            raise r.exc
+    return results
+
+
 class WorkerEnvs:
     """The envs of one worker (a process or a Ray actor) and the two calls run on them.
 
@@ -109,9 +148,14 @@ class WorkerEnvs:
     """
 
     def __init__(self, make_env: Callable[[], SimEnv], n: int):
+        from crest_train import faults
+
+        faults.disable()  # a run's fault points count in the run's process, not here
         if "torch" in sys.modules:  # a make_env that imports torch: keep it to one thread
             sys.modules["torch"].set_num_threads(1)
         self.envs = [make_env() for _ in range(n)]
+        self.slots: list[dict] = [{} for _ in range(n)]
+        """Per-env state an ``apply`` function keeps between calls (an expert, an episode)."""
 
     def ready(self) -> int:
         """Number of envs (a Ray actor's readiness probe)."""
@@ -139,11 +183,20 @@ class WorkerEnvs:
         """
         return [int(getattr(env, "renders", 0)) for env in self.envs]
 
+    def apply(self, items: Sequence[tuple[int, Callable, Any]]) -> list:
+        """``fn(env, slot, arg)`` for each ``(local env index, fn, arg)``, one after the other.
+
+        An exception is returned (as :class:`_Raised`), not raised, so the caller re-raises
+        the function's own error.
+        """
+        return [_apply_caught(fn, self.envs[i], self.slots[i], arg) for i, fn, arg in items]
+
     def close(self) -> None:
         """Close every env."""
         for env in self.envs:
             env.close()
         self.envs = []
+        self.slots = []
 
 
 class _PoolBase:
@@ -205,6 +258,22 @@ class _PoolBase:
         ]
         return self._scatter("step", items)
 
+    def apply(self, fn: Callable, items: Sequence[tuple[int, Any]]) -> list:
+        """``fn(env, slot, arg)`` on env ``g`` for each ``(g, arg)``, in the env's worker.
+
+        Items of one worker run one after the other, workers in parallel; results come in
+        item order. ``fn`` must pickle (a module-level function or a ``functools.partial``);
+        ``slot`` is a dict that lives with the env (kept between calls, lost on restart).
+
+        Raises:
+            the exception ``fn`` raised (the first in item order), WorkerDied, WorkerError.
+        """
+        return _unwrap(self._scatter("apply", [(g, (fn, arg)) for g, arg in items]))
+
+    def heads(self) -> list[int]:
+        """One env id per worker (its first env): where ``pool_map`` runs its items."""
+        return [ids[0] for ids in self.layout]
+
     def renders(self) -> list[int]:
         """Each env's ``renders`` counter (camera images rendered so far), in env order."""
         if self.closed:
@@ -241,12 +310,43 @@ class _PoolBase:
         raise NotImplementedError
 
 
-class SerialEnvPool(LocalEnvs):
+class InProcessEnvs(LocalEnvs):
+    """Envs of this process behind the pool interface, ``apply`` included (serial).
+
+    Args:
+        envs: the envs; they stay the caller's unless ``owns`` (then ``close`` closes them).
+        owns: close the envs on ``close``.
+    """
+
+    executor = "serial"
+
+    def __init__(self, envs: Sequence[SimEnv], owns: bool = False):
+        super().__init__(envs)
+        self.slots: list[dict] = [{} for _ in self.envs]
+        self.owns = owns
+
+    def apply(self, fn: Callable, items: Sequence[tuple[int, Any]]) -> list:
+        """``fn(env, slot, arg)`` on env ``g`` for each ``(g, arg)``, here, in order."""
+        while len(self.slots) < len(self.envs):
+            self.slots.append({})
+        return [fn(self.envs[g], self.slots[g], arg) for g, arg in items]
+
+    def heads(self) -> list[int]:
+        """``[0]``: ``pool_map`` runs every item on the first env."""
+        return [0]
+
+    def close(self) -> None:
+        """Close the envs if this object owns them."""
+        if self.owns:
+            super().close()
+
+
+class SerialEnvPool(InProcessEnvs):
     """``n_envs`` envs built in this process (the ``serial`` executor; owns and closes them)."""
 
     def __init__(self, make_env: Callable[[], SimEnv], n_envs: int):
         _layout(n_envs, 1)
-        super().__init__([make_env() for _ in range(n_envs)])
+        super().__init__([make_env() for _ in range(n_envs)], owns=True)
 
 
 def _worker_main(conn, make_env: Callable[[], SimEnv], n: int) -> None:
@@ -541,6 +641,92 @@ class RayEnvPool(_PoolBase):
             self._ray.shutdown()
 
 
+def pool_map(
+    pool,
+    fn: Callable[[SimEnv, dict, Any], Any],
+    items: Sequence[Any],
+    chunk: int = 1,
+    desc: str = "",
+    progress: bool = False,
+    on_result: Callable[[Any], None] | None = None,
+    max_restarts: int = 3,
+) -> list:
+    """``[fn(env, slot, item) for item in items]``, the items spread over the pool's workers.
+
+    For work that is a pure function of its item given an exact restore (building and
+    verifying candidate states, official starts, oracle rollouts, DART episodes): the results
+    do not depend on which env ran an item, so they are the serial ones whatever the pool.
+    Items go out in rounds: worker ``w`` gets ``chunk`` consecutive items per round (keep a
+    demo's items together: one model per worker), rounds run one after the other.
+
+    Args:
+        pool: an env pool (``make_env_pool``) or :class:`InProcessEnvs`.
+        fn: ``fn(env, slot, item) -> result`` (``slot``: a dict living with the env, for
+            caches); must pickle for worker pools.
+        items: the work.
+        chunk: consecutive items per worker per round.
+        desc: progress-bar label.
+        progress: show a progress bar.
+        on_result: called here with each result, in item order, as its round finishes.
+        max_restarts: how often a worker death may restart the pool (the round reruns).
+
+    Raises:
+        the exception ``fn`` raised; WorkerDied after ``max_restarts`` restarts.
+    """
+    heads = pool.heads()
+    per_round = max(1, int(chunk)) * len(heads)
+    out: list = []
+    restarts = 0
+    with tqdm(total=len(items), desc=desc, disable=not progress, leave=False) as bar:
+        for r0 in range(0, len(items), per_round):
+            block = items[r0 : r0 + per_round]
+            size = -(-len(block) // len(heads))  # spread a short last round over every worker
+            calls = [(heads[j // size], item) for j, item in enumerate(block)]
+            while True:
+                try:
+                    results = pool.apply(fn, calls)
+                    break
+                except WorkerDied as exc:
+                    if restarts >= max_restarts:
+                        raise WorkerDied(f"{exc}; gave up after {restarts} restarts") from exc
+                    restarts += 1
+                    log.warning(
+                        "%s; restart %d of %d: rerunning its round", exc, restarts, max_restarts
+                    )
+                    pool.restart()
+            for r in results:
+                if on_result is not None:
+                    on_result(r)
+            out += results
+            bar.update(len(block))
+    return out
+
+
+def machine_cores() -> int:
+    """Cores this process may run on (``os.sched_getaffinity``; ``os.cpu_count`` elsewhere)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_executor(executor: str, n_workers: int, n_envs: int) -> tuple[str, int]:
+    """The executor and worker count a run uses: ``auto`` and ``n_workers=0`` decided.
+
+    ``auto``: ``process`` when this machine has more than one core, else ``serial``.
+    ``n_workers`` 0: one worker per core. Workers never outnumber ``n_envs``.
+
+    Returns:
+        (executor name, workers); ``serial`` has 1.
+    """
+    if executor == "auto":
+        executor = "process" if machine_cores() > 1 else "serial"
+    if executor == "serial":
+        return executor, 1
+    n = n_workers or machine_cores()
+    return executor, max(1, min(n, n_envs))
+
+
 def make_env_pool(
     executor: str,
     make_env: Callable[[], SimEnv],
@@ -551,16 +737,17 @@ def make_env_pool(
     """The env pool of an executor: ``serial``, ``process`` or ``ray``.
 
     Args:
-        executor: one of :data:`EXECUTORS`.
+        executor: one of :data:`EXECUTORS` (``auto``: :func:`resolve_executor`).
         make_env: builds one env (picklable for ``process`` and ``ray``).
         n_envs: total envs (the batch size the policy sees).
-        n_workers: worker processes / actors (ignored by ``serial``).
+        n_workers: worker processes / actors (ignored by ``serial``; 0: one per core).
         **kwargs: passed to the pool (``context`` for ``process``; ``num_cpus``,
             ``init_kwargs`` for ``ray``).
 
     Raises:
         ValueError: unknown executor (the known ones are listed).
     """
+    executor, n_workers = resolve_executor(executor, n_workers, n_envs)
     return EXECUTORS.make(executor, make_env, n_envs, n_workers, **kwargs)
 
 
@@ -571,3 +758,9 @@ def _serial(make_env, n_envs: int, n_workers: int = 1, **kwargs: Any) -> EnvBack
 
 EXECUTORS.register("process", EnvPool)
 EXECUTORS.register("ray", RayEnvPool)
+
+
+@EXECUTORS.register("auto")
+def _auto(make_env, n_envs: int, n_workers: int = 0, **kwargs: Any) -> EnvBackend:
+    name, n = resolve_executor("auto", n_workers, n_envs)
+    return EXECUTORS.make(name, make_env, n_envs, n, **kwargs)

@@ -59,6 +59,8 @@ def harvest(
     ``state_id`` is ``<task>/policy_seed<seed>/tau<phase>``; ``remaining`` is t* - k, the
     policy's own remaining steps.
     """
+    if hasattr(envs, "apply"):  # an env pool: the snapshots stay in the workers until picked
+        return _harvest_pooled(envs, policy, starts, phases, horizon)
     task = envs[0].task
     rolled = rollout_snapshots(envs, policy, [s for _, s in starts], horizon)
     cands = []
@@ -69,6 +71,55 @@ def harvest(
             k = math.floor(phase * t_star)
             sid = f"{task}/policy_seed{seed}/tau{phase:g}"
             cands.append(Candidate(sid, task, f"policy_seed{seed}", phase, k, t_star - k, snaps[k]))
+    return cands
+
+
+def _restore(env: SimEnv, slot: dict, state: SimState):
+    slot["snapshots"] = []
+    return env.restore(state)
+
+
+def _snap_step(env: SimEnv, slot: dict, action) -> tuple[object, bool]:
+    slot["snapshots"].append(env.snapshot())
+    obs = env.step(action)
+    return obs, bool(env.success())
+
+
+def _pick(env: SimEnv, slot: dict, ks: Sequence[int]) -> tuple[str, list[SimState]]:
+    snaps = slot.pop("snapshots", [])
+    return env.task, [snaps[k] for k in ks]
+
+
+def _harvest_pooled(pool, policy, starts, phases, horizon) -> list[Candidate]:
+    """:func:`harvest` on an env pool: the same lockstep batches, policy here, envs there."""
+    cands = []
+    for i0 in range(0, len(starts), len(pool)):
+        chunk = starts[i0 : i0 + len(pool)]
+        obs = pool.apply(_restore, [(i, s) for i, (_, s) in enumerate(chunk)])
+        done = [-1] * len(chunk)
+        policy.reset(len(chunk))
+        for t in range(horizon):
+            alive = [i for i in range(len(chunk)) if done[i] < 0]
+            if not alive:
+                break
+            actions = policy.act(stack_obs(obs))
+            for i, (o, success) in zip(
+                alive, pool.apply(_snap_step, [(i, actions[i]) for i in alive]), strict=True
+            ):
+                obs[i] = o
+                if success:
+                    done[i] = t + 1
+        ks = [
+            [math.floor(p * t_star) for p in sorted(phases)] if t_star > 0 else []
+            for t_star in done
+        ]
+        picked = pool.apply(_pick, list(enumerate(ks)))
+        for (seed, _), t_star, k_list, (task, snaps) in zip(chunk, done, ks, picked, strict=True):
+            if t_star < 0:
+                continue
+            for phase, k, snap in zip(sorted(phases), k_list, snaps, strict=True):
+                sid = f"{task}/policy_seed{seed}/tau{phase:g}"
+                cands.append(Candidate(sid, task, f"policy_seed{seed}", phase, k, t_star - k, snap))
     return cands
 
 

@@ -8,6 +8,7 @@ the same verified starts).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -33,14 +34,17 @@ def make_expert_policy(
     """
     from crest_train.tasks import expert_tasks, has_expert, make_expert
 
-    if not envs:
+    if not len(envs):
         raise ValueError("expert policy needs envs=[...] (the envs the rollout steps)")
-    task = task or envs[0].task
+    pooled = hasattr(envs, "apply")  # an env pool: the experts live in its workers
+    task = task or getattr(envs, "task", None) or (None if pooled else envs[0].task)
+    if not task:
+        raise ValueError("expert policy on an env pool needs task=...")
     if not has_expert(task):
         raise ValueError(f"no expert for task {task!r}; known: {', '.join(expert_tasks())}")
-    other = sorted({e.task for e in envs if getattr(e, "task", task) != task})
-    if other:
-        raise ValueError(f"expert for task {task!r} bound to envs of task(s) {other}")
-    return ScriptedPolicy(
-        lambda: make_expert(task, **expert_kwargs), envs, policy_id=f"expert-{task}"
-    )
+    if not pooled:
+        other = sorted({e.task for e in envs if getattr(e, "task", task) != task})
+        if other:
+            raise ValueError(f"expert for task {task!r} bound to envs of task(s) {other}")
+    factory = functools.partial(make_expert, task, **expert_kwargs)  # pickles (env workers)
+    return ScriptedPolicy(factory, envs, policy_id=f"expert-{task}")

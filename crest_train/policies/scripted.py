@@ -6,6 +6,7 @@ rollout loop steps, so ``act`` row i labels ``envs[i]``.
 
 from __future__ import annotations
 
+import uuid
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -14,12 +15,34 @@ from crest_train.envs.base import SimEnv
 from crest_train.policies.base import ObservationBatch
 
 
+def _pooled_expert(slot: dict, arg: tuple[str, Callable[[], object]]):
+    """The env's expert of the policy whose token ``arg`` carries (built on first use)."""
+    token, make_expert = arg
+    experts = slot.setdefault("scripted_experts", {})
+    if token not in experts:
+        experts[token] = make_expert()
+    return experts[token]
+
+
+def _pooled_reset(env: SimEnv, slot: dict, arg) -> None:
+    _pooled_expert(slot, arg).reset()
+
+
+def _pooled_action(env: SimEnv, slot: dict, arg) -> np.ndarray:
+    return np.asarray(_pooled_expert(slot, arg).action(env), dtype=np.float32)
+
+
 class ScriptedPolicy:
     """``act`` returns ``expert.action(envs[i])`` for each row i of the batch.
 
+    ``envs`` is a list of envs (one expert each, here) or an env pool with ``apply``
+    (``audit.executor``'s pools): then each env's expert lives beside it, in its worker, and
+    ``act`` asks the pool for the actions (``make_expert`` must pickle: a module-level
+    function or a ``functools.partial``).
+
     Args:
         make_expert: Zero-argument factory of an expert (``reset()``, ``action(env) -> (7,)``).
-        envs: The envs the rollout loop steps, in batch-row order.
+        envs: The envs the rollout loop steps, in batch-row order, or their pool.
         policy_id: Recorded in rows (``scripted`` unless told otherwise).
     """
 
@@ -31,19 +54,28 @@ class ScriptedPolicy:
     ):
         self.envs = envs
         self._make_expert = make_expert
-        self.experts = [make_expert() for _ in envs]
+        self.pooled = hasattr(envs, "apply")
+        self.experts = [] if self.pooled else [make_expert() for _ in envs]
+        self._arg = (uuid.uuid4().hex, make_expert)  # names this policy's experts in the slots
         self.policy_id = policy_id
         self.n_envs = len(envs)
 
     def reset(self, n_envs: int = 1) -> None:
         """Fresh expert state for every env (``n_envs`` of them act in the next batch)."""
         self.n_envs = n_envs
+        if self.pooled:
+            self.envs.apply(_pooled_reset, [(i, self._arg) for i in range(n_envs)])
+            return
         for e in self.experts:
             e.reset()
 
     def reset_envs(self, env_ids) -> None:
         """Fresh expert state for some envs only."""
-        for i in np.asarray(env_ids, dtype=int).reshape(-1):
+        ids = [int(i) for i in np.asarray(env_ids, dtype=int).reshape(-1)]
+        if self.pooled:
+            self.envs.apply(_pooled_reset, [(i, self._arg) for i in ids])
+            return
+        for i in ids:
             self.experts[i].reset()
 
     def needs_images(self) -> np.ndarray:
@@ -55,4 +87,7 @@ class ScriptedPolicy:
         b = next(iter(obs.values())).shape[0]
         if b > len(self.envs):
             raise ValueError(f"ScriptedPolicy bound to {len(self.envs)} envs, got a batch of {b}")
+        if self.pooled:
+            acts = self.envs.apply(_pooled_action, [(i, self._arg) for i in range(b)])
+            return np.stack(acts).astype(np.float32)
         return np.stack([self.experts[i].action(self.envs[i]) for i in range(b)]).astype(np.float32)

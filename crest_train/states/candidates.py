@@ -92,7 +92,6 @@ def suffix_succeeds(env: SimEnv, state: SimState, actions: np.ndarray) -> bool:
 
 def judge(env: SimEnv, cand: Candidate, demo: Demo, zero_steps: int = 10) -> Verdict:
     """Expert-suffix validity and zero-action sanity for one candidate."""
-    faults.point("verify.state")
     valid = suffix_succeeds(env, cand.state, demo.actions[cand.k :])
     zero = np.zeros((zero_steps, demo.actions.shape[1]))
     zero_terminal = suffix_succeeds(env, cand.state, zero)
@@ -108,10 +107,11 @@ def verify(
 ) -> list[Verdict]:
     """Judge every candidate (one verdict each, same order)."""
     by_name = {d.name: d for d in demos}
-    return [
-        judge(env, c, by_name[c.demo], zero_steps)
-        for c in tqdm(cands, desc="validity", leave=False, disable=not progress)
-    ]
+    out = []
+    for c in tqdm(cands, desc="validity", leave=False, disable=not progress):
+        out.append(judge(env, c, by_name[c.demo], zero_steps))
+        faults.point("verify.state")  # after the verdict, as the pooled path counts them
+    return out
 
 
 def subset_hash(state_ids: Sequence[str]) -> str:

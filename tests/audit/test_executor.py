@@ -169,12 +169,28 @@ def test_worker_that_cannot_build_its_envs_reports_why():
 
 
 def test_make_env_pool_names():
-    assert EXECUTORS.known() == ["process", "ray", "serial"]
+    assert EXECUTORS.known() == ["auto", "process", "ray", "serial"]
     pool = make_env_pool("serial", _FakeEnv, 2, 4)
     assert isinstance(pool, SerialEnvPool) and len(pool) == 2
     pool.close()
-    with pytest.raises(ValueError, match="unknown executor 'dask'; known: process, ray, serial"):
+    with pytest.raises(ValueError, match="unknown executor 'dask'; known: auto, process, ray"):
         make_env_pool("dask", _FakeEnv, 2)
+
+
+def test_auto_is_a_process_pool_per_core_or_serial_on_one_core(monkeypatch):
+    from crest_train.audit import executor
+
+    monkeypatch.setattr(executor, "machine_cores", lambda: 4)
+    assert executor.resolve_executor("auto", 0, 8) == ("process", 4)
+    assert executor.resolve_executor("auto", 0, 3) == ("process", 3)  # never more than envs
+    assert executor.resolve_executor("auto", 2, 8) == ("process", 2)
+    assert executor.resolve_executor("ray", 0, 8) == ("ray", 4)
+    assert executor.resolve_executor("serial", 4, 8) == ("serial", 1)
+    monkeypatch.setattr(executor, "machine_cores", lambda: 1)
+    assert executor.resolve_executor("auto", 0, 8) == ("serial", 1)
+    pool = make_env_pool("auto", _FakeEnv, 2)
+    assert isinstance(pool, SerialEnvPool)
+    pool.close()
 
 
 def test_stock_stepping_gives_the_fast_rows(setup, serial_rows):

@@ -173,7 +173,7 @@ def test_two_node_cluster_gives_serial_rows_with_an_actor_killed(cluster, tmp_pa
     address, head, second = cluster
     started = time.time()
     serial_dir, ray_dir = tmp_path / "serial", tmp_path / "ray"
-    serial = _launch(serial_dir)
+    serial = _launch(serial_dir, "audit.executor=serial")
     on_ray = _launch(
         ray_dir, "audit.executor=ray", f"audit.ray_address={address}", "audit.n_workers=2"
     )
