@@ -83,6 +83,7 @@ class Runner:
             view.horizon,
             cfg.task.fast_step,
             demo_file=cfg.demos.path,
+            fast_osc=cfg.task.fast_osc,
         )
         return TaskRun(
             task,

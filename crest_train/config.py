@@ -72,6 +72,13 @@ class TaskConfig:
     """Step robosuite through ``envs.fast_step`` (MuJoCo's split step around the controller,
     no redundant forward passes): bitwise the stock result in about half the time. False runs
     robosuite's own substep loop (the stock path)."""
+    fast_osc: bool = False
+    """With ``fast_step``, run every substep with the OSC, torque clip and gripper fused into
+    one compiled function (``envs.fast_osc``): the same equations with other
+    floating-point rounding (a Cholesky solve for robosuite's inverse and pseudo-inverses), so
+    not bitwise the stock result; ``benchmarks/osc_agreement.py`` measures states and paired
+    outcomes against the exact path. Off by default (opt-in). Unlike ``fast_step`` it enters the
+    run's ``config_hash`` when on. Envs it does not fit (a non-Panda gripper) step exactly."""
     cameras: list[str] | None = None
     """Cameras rendered into every observation as ``observation.images.<camera>``
     (``agentview``, ``wrist``, or a robosuite camera name). None (the default): those the policy
@@ -88,6 +95,11 @@ class TaskConfig:
     def __post_init__(self) -> None:
         check(bool(self.name), "task", "must name a task or a suite")
         check(self.horizon >= 0, "task.horizon", f"must be >= 0, got {self.horizon}")
+        check(
+            self.fast_step or not self.fast_osc,
+            "task.fast_osc",
+            "needs task.fast_step=true (the fused OSC runs inside the fast step)",
+        )
         check(
             self.image_size is None or self.image_size > 0,
             "task.image_size",

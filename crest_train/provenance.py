@@ -4,7 +4,8 @@
 in its ``identity.json`` by the first run that writes there:
 
 - the config is the resolved config less the row-neutral fields (:func:`identity_fields`:
-  :data:`ROW_NEUTRAL`, :data:`STEPPING`, ``task.fast_step``), hashed by :func:`config_hash`
+  :data:`ROW_NEUTRAL`, :data:`STEPPING`, ``task.fast_step``; ``task.fast_osc`` only when
+  off), hashed by :func:`config_hash`
   into every row's ``config_hash`` (and so into every row's key);
 - the code family is the package version (``crest_train.__version__``): commits within one
   version are one family (each row's ``code_version`` still names its commit); a change that
@@ -106,12 +107,15 @@ def identity_fields(record: dict) -> dict:
     Left out: :data:`ROW_NEUTRAL`, :data:`STEPPING`, :data:`RETRYING` and ``task.fast_step``
     (bitwise the stock result), so adding an arm to a finished comparison keeps the identity
     of the rows already written. Fields added after rows were first written are left out at
-    their defaults, so a run that does not use them keeps its earlier hash.
+    their defaults, so a run that does not use them keeps its earlier hash: ``task.fast_osc``
+    (other rounding, so other rows) is in the hash only when on.
     """
     fields = {
         k: copy.deepcopy(v) for k, v in record.items() if k not in ROW_NEUTRAL and k != "algo_class"
     }
     fields["task"] = {k: v for k, v in fields["task"].items() if k != "fast_step"}
+    if not fields["task"].get("fast_osc", False):
+        fields["task"].pop("fast_osc", None)
     if fields["task"].get("render") == asdict(RenderConfig()):
         del fields["task"]["render"]
     if fields["policy"].get("inputs") is None:

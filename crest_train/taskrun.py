@@ -29,6 +29,7 @@ def make_task_env(
     image_size: int = DEFAULT_IMAGE_SIZE,
     demo_file: str | None = None,
     render: dict | None = None,
+    fast_osc: bool = False,
 ):
     """A fresh env of the task (module-level so it pickles for worker processes).
 
@@ -42,8 +43,11 @@ def make_task_env(
             config, robots, control frequency), not the task's default.
         render: renderer flags of the images (``reflections``, ``shadows``, ``skybox``;
             None: robosuite's look); only with cameras.
+        fast_osc: fuse the OSC of every substep (``envs.fast_osc``: rounding-only, opt-in).
     """
     kwargs: dict = {} if fast_step else {"fast_step": False}
+    if fast_osc:
+        kwargs["fast_osc"] = True
     if cameras:
         kwargs |= {"cameras": tuple(cameras), "camera_size": int(image_size)}
         if render is not None:

@@ -476,6 +476,7 @@ def make_file_env(
     camera_size: int | tuple[int, int] = 128,
     fast_step: bool = True,
     render: dict | None = None,
+    fast_osc: bool = False,
 ):
     """The env a demo file records (``check_file_env``), with the run's overrides.
 
@@ -493,6 +494,7 @@ def make_file_env(
         fast_step: step through ``envs.fast_step`` (bitwise the stock loop).
         render: renderer flags of the camera images (``reflections``, ``shadows``,
             ``skybox``; None: robosuite's look).
+        fast_osc: fuse the OSC of every substep (``envs.fast_osc``: rounding-only, opt-in).
 
     Raises:
         InputError: the file's env cannot be reproduced here (one line naming file and field).
@@ -506,6 +508,8 @@ def make_file_env(
         env_args = check_file_env(source)
         fields, libero = _file_env(Path(source))[1:]
     overrides: dict = {"fast_step": fast_step}
+    if fast_osc:
+        overrides["fast_osc"] = True
     if cameras:
         overrides |= {"cameras": tuple(cameras), "camera_size": camera_size}
         if render is not None:

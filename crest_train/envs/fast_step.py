@@ -36,6 +36,11 @@ Why this is bitwise the stock result:
   ``mj_step`` would reset after it: a substep that starts from a state MuJoCo would reject
   (NaN or beyond ``mjMAXVAL``) runs the stock way.
 
+``substeps(..., fused=True)`` (``task.fast_osc``, opt-in) runs the OSC, torque clip and gripper
+of every substep through ``envs.fast_osc`` instead: one compiled function, the same equations,
+other floating-point rounding, so not bitwise (see that module; ``FastStepper.fused_substeps``
+and ``declined_substeps`` count what ran).
+
 ``supported`` tells whether an env fits the transcription (one single-arm robot with robosuite's
 OSC without interpolators, robosuite's ``Controller.update`` / ``SingleArm.control`` /
 ``RobotEnv._pre_action`` or a registered pure pass-through of it such as LIBERO's, no MuJoCo
@@ -104,6 +109,16 @@ def supported(env) -> bool:
     )
 
 
+def fused_supported(env) -> bool:
+    """Whether the robosuite env ``env`` fits ``envs.fast_osc``'s fused substep.
+
+    The fast step's conditions (:func:`supported`) and a Panda gripper.
+    """
+    from robosuite.models.grippers.panda_gripper import PandaGripper
+
+    return supported(env) and type(env.robots[0].gripper) is PandaGripper
+
+
 class _ModelCache:
     """Constants of one compiled model / robot / controller, read as robosuite reads them."""
 
@@ -158,6 +173,19 @@ class _ModelCache:
         self.orientation_error = control_utils.orientation_error
         self.opspace_matrices = control_utils.opspace_matrices
         self.nullspace_torques = control_utils.nullspace_torques
+        self._fused = None  # envs.fast_osc.FusedPlan, built on first fused use
+
+    def fused_plan(self):
+        """``envs.fast_osc``'s plan for this model; None where the fused substep does not fit.
+
+        It fits where ``fused_supported`` holds: the fast step's conditions, a Panda gripper.
+        """
+        if self._fused is None:
+            from crest_train.envs import fast_osc
+
+            fits = self.supported and self.panda_gripper
+            self._fused = fast_osc.FusedPlan(self) if fits else False
+        return self._fused or None
 
     def valid_for(self, env) -> bool:
         sim = env.sim
@@ -204,12 +232,16 @@ class FastStepper:
 
     def __init__(self):
         self._cache: _ModelCache | None = None
+        self.fused_substeps = 0
+        """Substeps run through ``envs.fast_osc`` so far (``substeps(..., fused=True)``)."""
+        self.declined_substeps = 0
+        """Substeps the fused solve declined so far (robosuite's controller ran them)."""
 
     def clear(self) -> None:
         """Drop the cached model constants (and the references to the sim they hold)."""
         self._cache = None
 
-    def substeps(self, env, action: np.ndarray) -> bool:
+    def substeps(self, env, action: np.ndarray, fused: bool = False) -> bool:
         """Run all substeps of one control step; False (nothing run) if ``env`` is unsupported.
 
         ``env.timestep``, ``cur_time`` and ``_post_action`` stay the caller's.
@@ -217,6 +249,10 @@ class FastStepper:
         Args:
             env: the robosuite env.
             action: (action_dim,) float64 action.
+            fused: run the OSC, clip and gripper of every substep through ``envs.fast_osc``
+                (rounding-only, not bitwise) where it fits (``fused_supported``; the policy
+                substep's only where the controller's cached kinematics are current); elsewhere,
+                and on a substep the fused solve declines, robosuite's controller runs.
         """
         k = self._cache
         if k is None or not k.valid_for(env):
@@ -230,16 +266,30 @@ class FastStepper:
 
         # policy substep: the stock forward (its force-torque sensors feed the recent_* buffers)
         # and robosuite's own _pre_action (goal, buffers); only the controller's forward goes
+        plan = k.fused_plan() if fused else None
+        par = None
         if _maybe_bad(qpos) or _maybe_bad(qvel):
             sim.forward()
             env._pre_action(action, True)
             sim.step()
         else:
             k.mj_forward(m, d)
-            if c.new_update:
+            fresh = c.new_update  # False right after a reset: robosuite keeps stale kinematics
+            if fresh:
                 k.update_controller(c)
-            env._pre_action(action, True)
+            if plan is not None and fresh:  # the kernel reads the current state, not a cache
+                par = self._fused_policy_substep(k, action, plan)
+                if par is None:
+                    self.declined_substeps += 1
+                else:
+                    self.fused_substeps += 1
+            if par is None:
+                env._pre_action(action, True)
             mj_step2(m, d)
+
+        if plan is not None:
+            self._fused_substeps(k, env, action, plan, par)
+            return True
 
         # constant over the remaining substeps (set_goal runs on the policy substep only)
         desired_pos = np.array(c.goal_pos)
@@ -309,3 +359,96 @@ class FastStepper:
             ctrl[arm_actuators] = robot.torques
             mj_step2(m, d)
         return True
+
+    @staticmethod
+    def _fused_policy_substep(k: _ModelCache, action: np.ndarray, plan) -> np.ndarray | None:
+        """``RobotEnv._pre_action(action, True)`` with ``envs.fast_osc``'s OSC, clip, gripper.
+
+        robosuite's ``set_goal``, then the fused solve, then the ``recent_*`` buffers as
+        ``SingleArm.control`` writes them. Returns the step's fused parameters, or None where
+        the solve declines: nothing is written then but the goal, which robosuite's
+        ``_pre_action`` sets again to the same values (``set_goal`` reads only the cached
+        kinematics).
+        """
+        from robosuite.utils import transform_utils
+
+        from crest_train.envs.fast_osc import osc_substep
+
+        c, robot, gripper = k.controller, k.robot, k.gripper
+        c.set_goal(action[: k.control_dim])  # SingleArm.control, policy_step
+        gripper_action = action[k.control_dim :]
+        grip_step = np.array([-1.0, 1.0]) * gripper.speed * np.sign(gripper_action)
+        par = plan.params(k, c, grip_step)
+        grip = plan.grip_array(gripper.current_action)
+        out = plan.out
+        if osc_substep(*plan.data_args, *plan.site_args, par, grip, k.ctrl, out) != 0:
+            return None
+        n = plan.n
+        gripper.current_action = grip
+        c.torques, robot.torques = out[:n].copy(), out[n:].copy()
+        c.new_update = True
+        # SingleArm.control's policy-step buffers, line for line
+        robot.recent_qpos.push(robot._joint_positions)
+        robot.recent_actions.push(action)
+        robot.recent_torques.push(robot.torques)
+        robot.recent_ee_forcetorques.push(np.concatenate((robot.ee_force, robot.ee_torque)))
+        robot.recent_ee_pose.push(
+            np.concatenate((c.ee_pos, transform_utils.mat2quat(c.ee_ori_mat)))
+        )
+        robot.recent_ee_vel.push(np.concatenate((c.ee_pos_vel, c.ee_ori_vel)))
+        robot.recent_ee_vel_buffer.push(np.concatenate((c.ee_pos_vel, c.ee_ori_vel)))
+        diffs = np.vstack(
+            [
+                robot.recent_ee_acc.current,
+                robot.control_freq * np.diff(robot.recent_ee_vel_buffer.buf, axis=0),
+            ]
+        )
+        ee_acc = np.array(
+            [np.convolve(col, np.ones(10) / 10.0, mode="valid")[0] for col in diffs.transpose()]
+        )
+        robot.recent_ee_acc.push(ee_acc)
+        return par
+
+    def _fused_substeps(
+        self, k: _ModelCache, env, action: np.ndarray, plan, par: np.ndarray | None
+    ) -> None:
+        """Substeps 1..n-1 through ``envs.fast_osc`` (rounding-only).
+
+        A substep it declines (an ill-conditioned OSC solve) runs robosuite's controller, a bad
+        state the stock order. ``par``: the fused policy substep's parameters (None: robosuite
+        ran that substep; they are built here).
+        """
+        from crest_train.envs.fast_osc import bad_state, osc_substep
+
+        m, d, c, robot, gripper = k.m, k.d, k.controller, k.robot, k.gripper
+        qpos, qvel, ctrl, sim = k.qpos, k.qvel, k.ctrl, k.sim
+        mj_step1, mj_step2, last = k.mj_step1, k.mj_step2, k.n_substeps - 1
+        if par is None:
+            gripper_action = action[k.control_dim :]
+            grip_step = np.array([-1.0, 1.0]) * gripper.speed * np.sign(gripper_action)
+            par = plan.params(k, c, grip_step)
+        data_args, site_args, out = plan.data_args, plan.site_args, plan.out
+        gripper.current_action = plan.grip_array(gripper.current_action)  # unshared
+        fused_last = False
+        for i in range(1, k.n_substeps):
+            fused_last = False
+            if bad_state(qpos, qvel):
+                sim.forward()
+                env._pre_action(action, False)
+                sim.step()
+                continue
+            mj_step1(m, d)
+            if i == last:  # the kinematics a snapshot records: robosuite's exact read
+                k.update_controller(c)
+            status = osc_substep(*data_args, *site_args, par, gripper.current_action, ctrl, out)
+            if status == 0:
+                fused_last = True
+                self.fused_substeps += 1
+            else:  # robosuite's controller on the same state (its update forward is pure)
+                self.declined_substeps += 1
+                env._pre_action(action, False)
+            mj_step2(m, d)
+        if fused_last:  # the fused torques, where run_controller / control leave them
+            n = plan.n
+            c.torques, robot.torques = out[:n].copy(), out[n:].copy()
+            c.new_update = True

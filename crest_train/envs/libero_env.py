@@ -318,6 +318,8 @@ class LiberoEnv(RobosuiteEnv):
         fast_step: step through ``envs.fast_step`` (the default), bitwise robosuite's loop
             (LIBERO's ``_pre_action`` only calls robosuite's, its ``_post_action`` runs as
             usual); False: robosuite's own substep loop.
+        fast_osc: with ``fast_step``, the OSC of every substep fused (``envs.fast_osc``,
+            rounding-only; off by default).
         **env_kwargs: extra ``ControlEnv`` / robosuite keyword arguments (renderer flags and
             ``ignore_done`` are forced).
 
@@ -339,6 +341,7 @@ class LiberoEnv(RobosuiteEnv):
         task_order_index: int = 0,
         fast_step: bool = True,
         render: dict | None = None,
+        fast_osc: bool = False,
         **env_kwargs,
     ):
         if starts not in STARTS:
@@ -359,6 +362,7 @@ class LiberoEnv(RobosuiteEnv):
         self.task_order_index = int(task_order_index)
         self.starts = starts
         self.fast_step = bool(fast_step)
+        self.fast_osc = bool(fast_osc)
         self._fast_stepper = FastStepper()
         self.settle_steps = int(settle_steps)
         if horizon is None:

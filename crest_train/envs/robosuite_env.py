@@ -227,6 +227,9 @@ class RobosuiteEnv:
         fast_step: step with ``envs.fast_step`` (the default): the same substeps without the
             redundant forward passes and per-call lookups, bitwise equal to the stock loop;
             False runs robosuite's substep loop as written (not recorded in ``env_args``).
+        fast_osc: with ``fast_step``, run the OSC, torque clip and gripper of every substep
+            through ``envs.fast_osc`` (one compiled function: rounding-only, not bitwise; off
+            by default; not recorded in ``env_args``).
         **env_kwargs: extra ``robosuite.make`` keyword arguments (override the defaults; the
             renderer flags and ``ignore_done`` are always forced off / on; ``cameras`` are not
             recorded in ``env_args``).
@@ -268,6 +271,7 @@ class RobosuiteEnv:
         camera_size: int | tuple[int, int] = (128, 128),
         fast_step: bool = True,
         render: dict | None = None,
+        fast_osc: bool = False,
         **env_kwargs,
     ):
         if not isinstance(spec, TaskSpec):
@@ -293,6 +297,7 @@ class RobosuiteEnv:
         self._reset_cache: OrderedDict[int, SimState] = OrderedDict()
         self._model_sims = OrderedDict()
         self.fast_step = bool(fast_step)
+        self.fast_osc = bool(fast_osc)
         self._fast_stepper = FastStepper()
         self.env = self._make_robosuite_env()
         self._disable_unused_observables()
@@ -432,7 +437,8 @@ class RobosuiteEnv:
         """Apply one 20 Hz control step: robosuite's substep loop, then a fresh observation.
 
         With ``fast_step`` (the default) the substeps run through ``envs.fast_step`` (bitwise
-        the same result, about half the time); otherwise robosuite's loop as written.
+        the same result, about half the time), with ``fast_osc`` their OSC fused
+        (``envs.fast_osc``, rounding-only); otherwise robosuite's loop as written.
 
         Args:
             action: (7,) OSC_POSE delta in [-1, 1] (x, y, z, roll, pitch, yaw) + gripper
@@ -445,7 +451,7 @@ class RobosuiteEnv:
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         env, sim = self.env, self.env.sim
         env.timestep += 1
-        if not (self.fast_step and self._fast_stepper.substeps(env, action)):
+        if not (self.fast_step and self._fast_stepper.substeps(env, action, self.fast_osc)):
             for substep in range(self._n_substeps()):
                 sim.forward()
                 env._pre_action(action, substep == 0)
