@@ -166,6 +166,9 @@ class PolicyConfig:
     give_up_after: int = 3
     """Remote policies: requests in a row left unanswered after which the run stops with one
     line (0: never; an answered request resets the count)."""
+    max_in_flight: int = 8
+    """Remote policies: chunk requests in flight at once across envs (``RemotePolicy``'s
+    ``max_workers``); envs with actions queued step meanwhile."""
     trust_processor_code: bool = False
     """Let ``checkpoint``'s processor files name steps by a ``"class"`` import path: LeRobot
     imports and calls that code when it loads them. Off: such a checkpoint is refused with one
@@ -207,6 +210,11 @@ class PolicyConfig:
             self.give_up_after >= 0,
             "policy.give_up_after",
             f"must be >= 0, got {self.give_up_after}",
+        )
+        check(
+            self.max_in_flight >= 1,
+            "policy.max_in_flight",
+            f"must be >= 1, got {self.max_in_flight}",
         )
         if self.inputs is not None:
             known = ("observation.state", "observation.environment_state")

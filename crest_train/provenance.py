@@ -62,11 +62,13 @@ rows equal). ``audit.n_envs`` is not here: it is the width of every policy batch
 diffusion policy's noise is drawn for from one generator (and batched float results are not
 guaranteed bitwise equal across widths), so it can change rows."""
 
-RETRYING = ("tries", "backoff_s", "give_up_after", "trust_processor_code")
+RETRYING = ("tries", "backoff_s", "give_up_after", "max_in_flight", "trust_processor_code")
 """Policy fields that say how a policy is reached, not what it answers: how a remote policy's
 requests are retried (an answered request's action is the same after any number of retries; a
 rollout cut short by an outage is a ``transient`` error row, redone by a rerun) and whether a
-checkpoint may import processor code (it loads the same policy or is refused)."""
+checkpoint may import processor code (it loads the same policy or is refused), and how many
+requests may be in flight at once (each env's actions come from its own chunks whatever the
+timing)."""
 
 IDENTITIES = "identities"
 """Where ``resume=new`` puts a run whose config differs from its directory's."""

@@ -5,6 +5,11 @@ envs are either a plain list (in this process) or an env pool whose envs live in
 processes or Ray actors (``crest_train.audit.executor``): the loop, the batch composition and
 the policy calls (one per control step, in this process) are the same, so the rows are too.
 
+A remote policy (``policies.remote.RemotePolicy``: ``overlaps``) is not waited for in lockstep:
+envs whose chunk requests are in flight do not hold up the others, which step on their queued
+actions (``run_batch``'s ``overlap``). Each env's actions come only from its own chunks, asked
+with its own observation, so the rows are the lockstep ones whatever the server's timing.
+
 Images are rendered only where they are read. A policy may say, after each ``act``, which envs'
 images its next ``act`` reads (``needs_images() -> (B,) bool``: a chunking policy whose queue for
 env ``i`` still holds actions reads nothing of env ``i``); those envs step with images, the others
@@ -327,18 +332,31 @@ def _fill_images(obs: Observation, zeros: dict[str, np.ndarray]) -> Observation:
     return {**obs, **missing} if missing else obs
 
 
+def overlaps(policy: Policy) -> bool:
+    """Whether the policy offers the overlapped interface (``submit`` / ``collect`` / ``pop``).
+
+    Read off the policy's class (``RemotePolicy.overlaps``), not the instance: a wrapper that
+    forwards unknown attributes to an inner policy (``ConventionPolicy``, which maps each batch
+    in ``act``) must not pass for one, or its mapping would be bypassed.
+    """
+    return bool(getattr(type(policy), "overlaps", False))
+
+
 def run_batch(
     envs: Sequence[SimEnv] | EnvBackend,
     policy: Policy,
     jobs: Sequence[Job],
     render: str = "on_query",
+    overlap: bool = True,
 ) -> list[dict]:
-    """Run ``len(jobs) <= len(envs)`` rollouts in lockstep; one outcome dict per job.
+    """Run ``len(jobs) <= len(envs)`` rollouts; one outcome dict per job.
 
     Args:
         envs: a list of envs (stepped here, one after the other) or an env pool
             (``crest_train.audit.executor``: envs stepped in parallel in workers).
-        policy: called once per control step on the whole batch (B = ``len(jobs)``), here.
+        policy: called once per control step on the whole batch (B = ``len(jobs)``), here
+            (lockstep); or, for a policy that overlaps (``overlaps``: remote policies) and
+            ``overlap``, driven env by env (below).
         jobs: ``jobs[i]`` runs on env ``i``.
         render: ``"on_query"`` (default): after each ``act``, env ``i`` renders its cameras
             at the next step only where the policy's ``needs_images()`` says the next ``act``
@@ -347,12 +365,24 @@ def run_batch(
             is not rendered. ``"every_step"``: every observation is rendered (as for a
             policy without ``needs_images``). Rows are the same either way for a policy
             whose ``needs_images`` is truthful.
+        overlap: for a policy that overlaps, step the envs that have actions queued while
+            other envs' requests are in flight (False: lockstep, one ``act`` per step).
+
+    Overlapped: the envs whose queues ran empty send their requests (``policy.submit``, at
+    most the policy's ``max_workers`` in flight) with their own observation, and every env
+    with an action queued steps by one (``backend.step``, one call per control step among
+    them); the loop waits only when no env has an action. Env ``i``'s actions come only from
+    its own chunks, asked at the step its queue ran empty with that step's observation
+    (rendered as on query), so each env's trajectory, hence its row, is the lockstep one
+    whatever the server's timing.
 
     Outcome: the job's key and meta, plus ``success`` (bool, predicate fired before the
     horizon), ``steps`` (int), ``status`` (``ok`` / ``error``), ``error`` (str), ``noise_seed``,
     ``horizon`` and the perturbation's measurements. When the policy's server is unreachable
     (``policies.remote.ServerUnavailable``) the batch ends there: its unfinished rollouts are
-    error rows with ``transient=True``, which a rerun redoes (``audit.rows``).
+    error rows with ``transient=True`` (``error``: ``step <t>: <reason>``, ``t`` the step the
+    rollout had reached), which a rerun redoes (``audit.rows``); overlapped, rollouts that
+    had ended before the failure was seen keep their rows.
 
     Raises:
         ValueError: more jobs than envs, an unknown ``render``, or a ``needs_images()`` of
@@ -363,7 +393,6 @@ def run_batch(
     backend = as_backend(envs)
     if len(jobs) > len(backend):
         raise ValueError(f"{len(jobs)} jobs for {len(backend)} envs")
-    n = len(jobs)
     outs: list[dict] = []
     obs: list[Observation | None] = []
     for job, (o, fields) in zip(jobs, backend.start(jobs), strict=True):
@@ -372,11 +401,41 @@ def run_batch(
         out.update(fields)
         outs.append(out)
         obs.append(o)
-    alive = [o["status"] == "ok" and not o["success"] for o in outs]
     template = next((o for o in obs if o is not None), None)
     zeros = {
         k: np.zeros_like(v) for k, v in (template or {}).items() if k.startswith(IMAGE_KEY_PREFIX)
     }
+    loop = _overlapped if overlap and overlaps(policy) else _lockstep
+    loop(backend, policy, jobs, outs, obs, zeros, render == "on_query" and bool(zeros))
+    return outs
+
+
+def _apply(outs: list[dict], alive: list[bool], i: int, t: int, result: StepResult) -> None:
+    """Env ``i``'s control step ``t`` into its outcome; a failure or success ends it."""
+    o, success, error = result
+    if error:
+        outs[i].update(status="error", error=error, success=False)
+        alive[i] = False
+    elif success:
+        outs[i]["success"] = True
+        alive[i] = False
+    if o is not None:
+        outs[i]["steps"] = t + 1
+
+
+def _lockstep(
+    backend: EnvBackend,
+    policy: Policy,
+    jobs: Sequence[Job],
+    outs: list[dict],
+    obs: list[Observation | None],
+    zeros: dict[str, np.ndarray],
+    on_query: bool,
+) -> None:
+    """One ``policy.act`` on the whole batch per control step, then one ``backend.step``."""
+    n = len(jobs)
+    alive = [o["status"] == "ok" and not o["success"] for o in outs]
+    template = next((o for o in obs if o is not None), None)
     policy.reset(n)
     for t in range(max(j.horizon for j in jobs)):
         if not any(alive):
@@ -401,24 +460,82 @@ def run_batch(
             continue
         acts = [actions[i] for i in idx]
         need = None
-        if render == "on_query" and zeros:
+        if on_query:
             need = images_needed(policy, n)
             need &= np.array([t + 1 < j.horizon for j in jobs])  # a last obs is never read
         if need is None or need[idx].all():
             results = backend.step(idx, acts, t)
         else:
             results = backend.step(idx, acts, t, images=[bool(need[i]) for i in idx])
-        for i, (o, success, error) in zip(idx, results, strict=True):
-            if o is not None:
-                obs[i] = o
-                outs[i]["steps"] = t + 1
-            if error:
-                outs[i].update(status="error", error=error, success=False)
-                alive[i] = False
-            elif success:
-                outs[i]["success"] = True
-                alive[i] = False
-    return outs
+        for i, result in zip(idx, results, strict=True):
+            if result[0] is not None:
+                obs[i] = result[0]
+            _apply(outs, alive, i, t, result)
+
+
+def _overlapped(
+    backend: EnvBackend,
+    policy,
+    jobs: Sequence[Job],
+    outs: list[dict],
+    obs: list[Observation | None],
+    zeros: dict[str, np.ndarray],
+    on_query: bool,
+) -> None:
+    """Envs with actions queued step while other envs' requests are in flight (``run_batch``).
+
+    ``policy``: a policy that overlaps (``RemotePolicy``: ``queued``, ``in_flight``,
+    ``submit``, ``collect``, ``pop``, ``needs_images``). Each pass: envs whose queue is empty
+    submit their current observation; the chunks that have arrived are queued (the loop blocks
+    only when no env has an action); every env with an action queued steps once, one
+    ``backend.step`` per control step among them (the step is named in error rows).
+    """
+    n = len(jobs)
+    alive = [
+        o["status"] == "ok" and not o["success"] and j.horizon > 0
+        for o, j in zip(outs, jobs, strict=True)
+    ]
+    t = [0] * n  # each env's next control step
+    policy.reset(n)
+    try:
+        while any(alive):
+            for i in range(n):
+                if alive[i] and not policy.queued(i) and not policy.in_flight(i):
+                    policy.submit(i, stack_obs([_fill_images(obs[i], zeros)]))
+            policy.collect()
+            ready = [i for i in range(n) if alive[i] and policy.queued(i)]
+            if not ready:
+                policy.collect(wait=True)
+                continue
+            acts = {i: policy.pop(i) for i in ready}
+            need = images_needed(policy, n) if on_query else None
+            groups: dict[int, list[int]] = {}  # fixed before stepping: a step moves t[i] on
+            for i in ready:
+                groups.setdefault(t[i], []).append(i)
+            for step in sorted(groups):
+                idx = groups[step]
+                # a last observation is never read
+                flags = [
+                    need is None or (bool(need[i]) and step + 1 < jobs[i].horizon) for i in idx
+                ]
+                a = [acts[i] for i in idx]
+                if all(flags):
+                    results = backend.step(idx, a, step)
+                else:
+                    results = backend.step(idx, a, step, images=flags)
+                for i, result in zip(idx, results, strict=True):
+                    if result[0] is not None:
+                        obs[i] = result[0]
+                    _apply(outs, alive, i, step, result)
+                    t[i] = step + 1
+                    if t[i] >= jobs[i].horizon:
+                        alive[i] = False
+    except ServerUnavailable as exc:  # the server failed, not the rollouts: redone on resume
+        for i in range(n):
+            if alive[i]:
+                outs[i].update(status="error", error=f"step {t[i]}: {exc}", transient=True)
+    finally:
+        policy.reset(n)  # drops the requests still in flight
 
 
 def _chunks(jobs: Sequence[Job], size: int) -> Iterator[Sequence[Job]]:
@@ -483,6 +600,7 @@ def run_jobs(
     lanes: bool = False,
     render: str = "on_query",
     max_restarts: int = 3,
+    overlap: bool = True,
 ) -> Iterator[dict]:
     """Run all jobs in batches of ``len(envs)``, yielding outcomes as each batch finishes.
 
@@ -504,6 +622,9 @@ def run_jobs(
         max_restarts: how many times this call may restart a pool whose worker died
             (:class:`WorkerDied`; the batch it cut short reruns whole, see the module
             docstring), one log line each.
+        overlap: for a policy that overlaps (remote policies), step envs with actions queued
+            while other envs' requests are in flight (see :func:`run_batch`; same rows);
+            False: lockstep.
 
     Raises:
         WorkerDied: a worker died once more after ``max_restarts`` restarts (the last death's
@@ -520,7 +641,7 @@ def run_jobs(
         rngs = _rng_states() if restart is not None else None
         while True:
             try:
-                outs = run_batch(backend, policy, chunk, render=render)
+                outs = run_batch(backend, policy, chunk, render=render, overlap=overlap)
                 break
             except WorkerDied as exc:
                 if restart is None:

@@ -43,6 +43,7 @@ def fixed_policy(
     if p.type in REMOTE:
         kwargs = {"url": p.url, "instruction": p.instruction or instruction, "n_envs": n_envs}
         kwargs |= {"tries": p.tries, "backoff_s": p.backoff_s, "give_up_after": p.give_up_after}
+        kwargs |= {"max_workers": p.max_in_flight}
         if p.type == "openvla_oft_remote":
             kwargs |= {
                 "binarize_gripper": p.binarize_gripper,

@@ -43,6 +43,17 @@ and so is an empty instruction (naming ``policy.instruction``), unless the clien
 says so once); an OpenVLA-OFT model then acts blind: useful to exercise the protocol, not to
 measure the VLA.
 
+Overlapped acting (``overlaps``): besides the lockstep ``act`` (one call per control step for
+the whole batch, which waits for every request it sends), the rollout may drive envs one by one
+(``audit.rollout.run_batch``): ``submit(i, obs_i)`` sends env ``i``'s request in the background
+(at most ``max_workers`` in flight across envs, the others wait in turn), ``collect()`` moves the
+chunks that have arrived into their queues, ``pop(i)`` takes env ``i``'s next action, so envs
+with queued actions step while the others' requests are in flight. Env ``i``'s actions come
+only from its own chunks, asked with its own observation at the step its queue ran empty, so
+each env's action sequence (and the server's view of each session) is that of lockstep
+whatever the timing. ``reset`` / ``reset_envs`` drop the requests in flight of the envs they
+reset (waiting for those already sent; their answers are discarded).
+
 Outages: a request that meets a connection error, a time-out or a 5xx answer is retried
 ``tries`` times in all, sleeping ``backoff_s * 2**k`` between attempts (defaults 6 and 1 s:
 1 + 2 + 4 + 8 + 16 = 31 s), one WARNING line per retry naming the url. When its tries run out
@@ -67,7 +78,8 @@ import time
 import uuid
 import warnings
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
+from concurrent.futures import wait as wait_futures
 from typing import Any
 
 import numpy as np
@@ -455,7 +467,8 @@ class RemotePolicy:
         give_up_after: Requests in a row left unanswered after which the client stops the run
             (``ActClient``; 0: never).
         token: Bearer token for servers that require one.
-        max_workers: Requests in flight at once when several envs need chunks (1: sequential).
+        max_workers: Requests in flight at once when several envs need chunks (1: sequential),
+            in ``act`` and across ``submit`` calls.
         action_dim: Width of the actions the server must return.
         binarize_gripper: LIBERO convention: snap the gripper to +-1 (as OFT's eval does).
         send_obs: LIBERO convention: also send the ``observation.*`` arrays the OFT body does
@@ -514,7 +527,13 @@ class RemotePolicy:
         """Requests answered so far (for tests and throughput accounting)."""
         self._client_id = uuid.uuid4().hex[:12]
         self._warned_blind = False
+        self._pool: ThreadPoolExecutor | None = None
+        self._inflight: dict[int, Future] = {}
         self.reset(n_envs)
+
+    overlaps = True
+    """Offers ``submit`` / ``collect`` / ``pop``: the rollout may step envs with queued actions
+    while other envs' requests are in flight (``audit.rollout.run_batch``)."""
 
     @property
     def policy_id(self) -> str:
@@ -531,7 +550,11 @@ class RemotePolicy:
         return self.client.get("/health")
 
     def close(self) -> None:
-        """Close the HTTP connection pool."""
+        """Drop the requests in flight (waiting for those sent), close the HTTP connection pool."""
+        self._drop(list(self._inflight))
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         self.client.close()
 
     def __enter__(self) -> RemotePolicy:
@@ -543,7 +566,11 @@ class RemotePolicy:
     # episodes -----------------------------------------------------------------------------------
 
     def reset(self, n_envs: int = 1) -> None:
-        """Start ``n_envs`` fresh episodes: empty every queue; next requests carry ``reset``."""
+        """Start ``n_envs`` fresh episodes: requests in flight dropped, queues emptied.
+
+        The next request of every env carries ``reset``.
+        """
+        self._drop(list(self._inflight))
         self.n_envs = n_envs
         self._queues: list[deque] = [deque() for _ in range(n_envs)]
         self._fresh = [True] * n_envs
@@ -558,8 +585,13 @@ class RemotePolicy:
         self._active = [bool(a) for a in active]
 
     def reset_envs(self, env_ids: list[int] | np.ndarray) -> None:
-        """Start fresh episodes in some envs only; the others keep their queues."""
-        for i in np.asarray(env_ids, dtype=int).reshape(-1):
+        """Start fresh episodes in some envs only; the others keep their queues and requests.
+
+        The reset envs' requests in flight are dropped (``_drop``).
+        """
+        ids = [int(i) for i in np.asarray(env_ids, dtype=int).reshape(-1)]
+        self._drop(ids)
+        for i in ids:
             self._queues[i].clear()
             self._fresh[i] = True
 
@@ -603,8 +635,9 @@ class RemotePolicy:
         if need:
             bodies = [self._body(obs, i) for i in need]
             if self.max_workers > 1 and len(need) > 1:
-                with ThreadPoolExecutor(min(self.max_workers, len(need))) as pool:
-                    answers = list(pool.map(lambda b: self.client.post("/act", b), bodies))
+                futures = [self._workers().submit(self.client.post, "/act", b) for b in bodies]
+                wait_futures(futures)  # all answered or failed before any error is raised
+                answers = [f.result() for f in futures]
             else:
                 answers = [self.client.post("/act", b) for b in bodies]
             for i, answer in zip(need, answers, strict=True):
@@ -615,6 +648,98 @@ class RemotePolicy:
         return np.stack([q.popleft() if q else np.zeros(dim) for q in self._queues]).astype(
             np.float32
         )
+
+    # overlapped acting (the rollout steps envs one by one) --------------------------------------
+
+    def queued(self, env: int) -> int:
+        """Actions queued for env ``env`` (0: its next action needs a request)."""
+        return len(self._queues[env])
+
+    def in_flight(self, env: int) -> bool:
+        """Whether a request of env ``env`` is out (sent, or waiting for a free slot)."""
+        return env in self._inflight
+
+    def submit(self, env: int, obs: ObservationBatch) -> None:
+        """Ask the server for env ``env``'s next chunk in the background (``collect`` takes it).
+
+        The request is ``act``'s for that env: the same body (``reset`` set on an episode's
+        first request), at most ``max_workers`` requests in flight across envs.
+
+        Args:
+            env: the env, ``0 <= env < n_envs``, with an empty queue and no request in flight.
+            obs: env ``env``'s observation as a batch of one, feature name -> (1, ...) arrays
+                (``audit.rollout.stack_obs([o])``: the row ``act`` would read).
+
+        Raises:
+            ValueError: ``env`` out of range, with actions queued or a request in flight, or
+                ``obs`` not a batch of one.
+            RemotePolicyError: (LIBERO convention, without ``blind``) the observation lacks an
+                image or the instruction is empty; nothing is sent.
+        """
+        if not 0 <= env < self.n_envs:
+            raise ValueError(f"env {env} out of range for n_envs={self.n_envs}")
+        if self._queues[env] or env in self._inflight:
+            raise ValueError(f"env {env} has actions queued or a request in flight")
+        batch = len(next(iter(obs.values())))
+        if batch != 1:
+            raise ValueError(f"submit takes one env's observation (batch of 1), got {batch}")
+        self._check_inputs(obs)
+        body = self._body(obs, env, row=0)
+        self._inflight[env] = self._workers().submit(self._ask, body)
+
+    def collect(self, wait: bool = False) -> list[int]:
+        """Move the chunks that have arrived into their envs' queues.
+
+        Args:
+            wait: first block until a request in flight finishes (none in flight: no wait).
+
+        Returns:
+            The envs whose queues were filled, ascending.
+
+        Raises:
+            ServerUnavailable, RemotePolicyError: a finished request failed (as ``act`` would;
+                the lowest such env's, whose queue stays empty). Chunks of lower envs are
+                already queued; other finished requests wait for the next call.
+        """
+        if wait and self._inflight and not any(f.done() for f in self._inflight.values()):
+            wait_futures(list(self._inflight.values()), return_when=FIRST_COMPLETED)
+        filled = []
+        for i in sorted(i for i, f in self._inflight.items() if f.done()):
+            chunk = self._inflight.pop(i).result()  # raises the request's error
+            self._queues[i].extend(chunk)
+            self._fresh[i] = False
+            self.requests += 1
+            filled.append(i)
+        return filled
+
+    def pop(self, env: int) -> np.ndarray:
+        """Env ``env``'s next queued action, float32 (action_dim,), env-ready.
+
+        Raises:
+            IndexError: its queue is empty (``submit`` then ``collect`` first).
+        """
+        return np.asarray(self._queues[env].popleft(), dtype=np.float32)
+
+    def _workers(self) -> ThreadPoolExecutor:
+        """The ``max_workers`` threads requests are posted from (made on first use)."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.max_workers, thread_name_prefix="remote-act")
+        return self._pool
+
+    def _ask(self, body: dict[str, Any]) -> np.ndarray:
+        """One request's decoded chunk (K, action_dim) (in a worker thread)."""
+        return self._decode(self.client.post("/act", body))
+
+    def _drop(self, envs: list[int]) -> None:
+        """Forget the requests in flight of ``envs``; answers and errors are discarded.
+
+        Those not yet sent are cancelled; those sent are waited for, so that no thread still
+        posts for these envs afterwards (a request in its retries waits them out, as ``act``).
+        """
+        futures = [self._inflight.pop(i) for i in envs if i in self._inflight]
+        for f in futures:
+            f.cancel()
+        wait_futures(futures)
 
     def probe(self, obs: ObservationBatch) -> np.ndarray:
         """One request built from env 0 of a real observation batch; the checked chunk.
@@ -662,20 +787,22 @@ class RemotePolicy:
                 "instruction in every request (set policy.instruction or use a task with one)"
             )
 
-    def _body(self, obs: ObservationBatch, i: int) -> dict[str, Any]:
+    def _body(self, obs: ObservationBatch, i: int, row: int | None = None) -> dict[str, Any]:
+        """Env ``i``'s request body from row ``row`` of ``obs`` (default: row ``i``)."""
+        r = i if row is None else row
         if self.convention == "libero":
             body = {
-                "full_image": self._image(obs, AGENTVIEW_KEY, i),
-                "wrist_image": self._image(obs, WRIST_KEY, i),
-                "state": libero_state(obs[STATE_KEY][i]),
+                "full_image": self._image(obs, AGENTVIEW_KEY, r),
+                "wrist_image": self._image(obs, WRIST_KEY, r),
+                "state": libero_state(obs[STATE_KEY][r]),
                 "instruction": self.instruction,
             }
             if self.send_obs:
                 for k, v in obs.items():
                     if k.startswith(OBS_PREFIX) and k not in LIBERO_CARRIED:
-                        body[k] = np.ascontiguousarray(v[i])
+                        body[k] = np.ascontiguousarray(v[r])
         else:
-            body = {k: np.ascontiguousarray(v[i]) for k, v in obs.items()}
+            body = {k: np.ascontiguousarray(v[r]) for k, v in obs.items()}
             body["instruction"] = self.instruction
         if self.sessions:
             body["session"] = self.session_id(i)

@@ -71,6 +71,7 @@ def test_config_hash_leaves_out_only_row_neutral_fields():
         replace(base, audit=replace(base.audit, executor="ray", ray_address="ray://h:1")),
         replace(base, task=replace(base.task, fast_step=False)),
         replace(base, wandb=replace(base.wandb, mode="disabled")),
+        replace(base, policy=replace(base.policy, max_in_flight=1)),
     ]
     assert {config_hash(c) for c in neutral} == {config_hash(base)}
     changing = [
