@@ -26,6 +26,7 @@ opens the pool again; ``rollout.run_jobs`` does so and reruns the batch the deat
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import logging
 import multiprocessing as mp
@@ -189,7 +190,11 @@ class WorkerEnvs:
         An exception is returned (as :class:`_Raised`), not raised, so the caller re-raises
         the function's own error.
         """
-        return [_apply_caught(fn, self.envs[i], self.slots[i], arg) for i, fn, arg in items]
+        # Ray hands out read-only, zero-copy arrays, which ``mujoco.mj_setState`` refuses
+        return [
+            _apply_caught(fn, self.envs[i], self.slots[i], copy.deepcopy(arg))
+            for i, fn, arg in items
+        ]
 
     def close(self) -> None:
         """Close every env."""

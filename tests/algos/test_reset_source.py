@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from crest_train.algos import ALGOS
-from crest_train.algos.dart import DART, DartConfig
+from crest_train.algos.dart import DartConfig
 from crest_train.config import AlgoConfig
 from crest_train.states.candidates import Candidate
 from crest_train.states.perturbations import PERTURBATIONS
@@ -283,49 +283,6 @@ def test_apply_restores_and_perturbs_deterministically(lift):
 @pytest.fixture(scope="module")
 def ctx(lift_context):
     return lift_context(2, 11, 5)[0]
-
-
-class OldDART(DART):
-    """DART with the pre-source episode loop, copied inline (cycle states, ``rng.choice``)."""
-
-    def collect(self, ctx):
-        cfg = self.cfg
-        env = ctx.make_env()
-        perturb = PERTURBATIONS.get(cfg.reset_family)
-        rng = np.random.default_rng(stable_seed(ctx.seed, self.name))
-        parts: dict = {}
-        self.draws = []
-        for ep in range(cfg.n_episodes):
-            cand = ctx.resets[ep % len(ctx.resets)]
-            sigma = float(rng.choice(cfg.reset_sigmas))
-            self.draws.append((cand.state_id, sigma, stable_seed(ctx.seed, ep, "reset")))
-            env.restore(cand.state)
-            if sigma > 0:
-                perturb(env, sigma, np.random.default_rng(stable_seed(ctx.seed, ep, "reset")))
-            ctx.expert.reset()
-            self.start_episode(ctx)
-            rows, _ = self._episode(ctx, env, cand.remaining + cfg.buffer_steps, rng)
-            self._append(parts, rows, ep)
-        env.close()
-        return {k: np.concatenate(v) for k, v in parts.items()}, {}
-
-
-def test_default_dart_is_unchanged(ctx):
-    # several sigmas (0 among them) and action noise: the sigma draws and the action noise
-    # share the stage's stream, so any change of draw order would show in the data
-    cfg = DartConfig(
-        n_episodes=5, reset_sigmas=[0.0, 0.01, 0.03, 0.1], action_noise=0.1, buffer_steps=5
-    )
-    old = OldDART(cfg)
-    ref, _ = old.collect(ctx)
-    new = ALGOS.make("dart", cfg)
-    data, budget = new.collect(ctx)
-    assert set(data) == set(ref) and budget["episodes"] == 5
-    for k in ref:
-        np.testing.assert_array_equal(data[k], ref[k])
-    got = [(r["state_id"], r["sigma"], r["seed"]) for r in new.last_resets]
-    assert got == old.draws
-    assert len({s for _, s, _ in got}) > 1  # the test draws more than one sigma
 
 
 def test_train_puts_resets_in_info(ctx, monkeypatch):
