@@ -25,6 +25,7 @@ import functools
 import gc
 import json
 import sys
+import threading
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -68,6 +69,9 @@ class Runner:
             for t in names
         }
         self.info["views"] = {t: asdict(tr.view) for t, tr in self.tasks.items()}
+        self.val: dict = {}  # task -> its validation split (``algos.selection.ValSplit``)
+        self.selectors: dict = {}  # task -> its ``algos.selection.Selector``
+        _check_selection(cfg)
         cameras = any(tr.view.cameras for tr in self.tasks.values())
         self.common.update(render_provenance(cfg, cameras))
         if cameras:
@@ -107,11 +111,11 @@ class Runner:
         save_config(self.cfg, self.run_dir / "config.json")
         try:
             self.setup()
+            self.validation()
             # robosuite's MjSim.free runs gc.collect() on every model recompile (a restore of
             # another demo's model): freezing the long-lived setup objects makes that ~3x cheaper
             gc.freeze()
-            policies = self.base_policies()
-            self.oracle()
+            policies = self.base_beside_oracles()
             if self.cfg.audit.policy_reached:
                 self.policy_reached(policies)
             first = self.cfg.audit_stage
@@ -187,6 +191,44 @@ class Runner:
         entries = [e for tr in self.tasks.values() for e in tr.entries]
         write_atomic(self.run_dir / "verified.json", json.dumps(entries, indent=1))
 
+    def validation(self) -> None:
+        """Hold out each task's validation split (``algo.val_states``; none when 0)."""
+        from crest_train.algos.selection import validation_split
+
+        n = self.cfg.algo.val_states
+        if not n or not self.cfg.stages:
+            return
+        for t, tr in self.tasks.items():
+            self.val[t] = validation_split(tr.resets, n, self.cfg.seed, t)
+        self.info["validation"] = {t: v.record() for t, v in self.val.items()}
+
+    def select_base(self, base: dict) -> None:
+        """The base's validation rows, once per task, when an arm selects checkpoints."""
+        from crest_train.algos.selection import ROWS_FILE, Selector, validation_plan
+
+        if not self.val or not any(a.select_checkpoints for a in arm_algos(self.cfg).values()):
+            return
+        a = self.cfg.audit
+        for t, tr in self.tasks.items():
+            plan = validation_plan(tr.plan, self.val[t], a.auc_upper)
+            rows = self.run_dir / ROWS_FILE
+            sel = Selector(plan, rows, self.common, a.auc_upper, a.clean_margin, self.progress)
+            self.info.setdefault("validation_base", {})[t] = sel.run_base(tr.env_pool(), base[t])
+            self.selectors[t] = sel
+            self._done_with(tr)
+
+    def _record_selection(self, name: str, budgets: dict) -> None:
+        """A stage's selection records (from its budget files) into run_info and selection.json."""
+        from crest_train.algos.selection import RECORD_FILE
+
+        sel = {t: b["info"].get("selection") for t, b in budgets.items() if b}
+        sel = {t: r for t, r in sel.items() if r}
+        if not sel:
+            return
+        self.info.setdefault("selection", {})[name] = sel
+        record = {"validation": self.info.get("validation", {}), "stages": self.info["selection"]}
+        write_atomic(self.run_dir / RECORD_FILE, json.dumps(record, indent=2))
+
     def _done_with(self, tr: TaskRun) -> None:
         """Free a suite task's envs until its next phase (one task's envs alive at a time).
 
@@ -205,6 +247,47 @@ class Runner:
             for kind in self.cfg.audit.oracles:
                 run_oracle(pool, tr.plan, demos, self.writer, self.common, kind, self.progress)
             self._done_with(tr)
+
+    def base_beside_oracles(self) -> dict:
+        """The base policies (``base_policies``) and the oracles' rows (``oracle``).
+
+        The oracles do not depend on the policy. When BC trains the base here (one core) while
+        the env workers are other processes (``process`` / ``ray``) and the run has one task,
+        the oracles run in a second thread beside BC instead of after it, so the workers are
+        not idle through BC. Rows, their order and the checkpoint are those of the sequential
+        order: the oracles' are the only rows written meanwhile, and BC reads no env.
+        An error in either is raised (BC's first); a BC error leaves the oracle thread to end
+        when ``run`` closes the pools.
+        """
+        if not self._bc_beside_oracles():
+            policies = self.base_policies()
+            self.oracle()
+            return policies
+        failed: list[BaseException] = []
+
+        def oracles() -> None:
+            try:
+                self.oracle()
+            except BaseException as exc:  # re-raised in this thread below
+                failed.append(exc)
+
+        beside = threading.Thread(target=oracles, name="crest-oracles", daemon=True)
+        beside.start()
+        policies = self.base_policies()
+        beside.join()
+        if failed:
+            raise failed[0]
+        return policies
+
+    def _bc_beside_oracles(self) -> bool:
+        """One task, oracles to run, a base BC trains here, env workers in other processes."""
+        from crest_train.policies.build import trainable
+
+        cfg = self.cfg
+        if len(self.tasks) != 1 or not cfg.audit.oracles or cfg.policy.checkpoint:
+            return False
+        tr = next(iter(self.tasks.values()))
+        return trainable(cfg.policy.type) and tr._executor(cfg.audit)[0] != "serial"
 
     def base_policies(self) -> dict:
         """Every task's stage-0 policy (``algos.pretrain.base_policy``); records BC's cost.
@@ -273,6 +356,7 @@ class Runner:
         :func:`train_seed_root` (``seed``, ``s``) instead of ``seed``.
         """
         n = 0
+        self.select_base(base)
         for s in range(self.cfg.train_seeds):
             for arm, algo in arm_algos(self.cfg).items():
                 policies = base if n == 0 else self.base_policies()
@@ -304,6 +388,7 @@ class Runner:
         for t, tr in self.tasks.items():
             out[t], budgets[t] = self._stage_task(tr, i, chain, algo, policies[t], parent, root)
             self._done_with(tr)
+        self._record_selection(name, budgets)
         if all(b is not None for b in budgets.values()):
             self.info["budgets"][name] = {
                 "budget": _sum_budgets([b["budget"] for b in budgets.values()]),
@@ -349,6 +434,8 @@ class Runner:
                 self.progress,
                 run_dir=self.run_dir,
                 command=self.command,
+                validation=self.val.get(tr.task),
+                selector=self.selectors.get(tr.task) if algo.select_checkpoints else None,
             )
             result = ALGOS.make(algo.name, algo).train(ctx)
             policy = result.policy
@@ -373,6 +460,30 @@ class Runner:
     def _timed(self, name: str, fn, t0: float) -> None:
         fn()
         self.info["stage_times_s"][name] = time.time() - t0
+
+
+def _check_selection(cfg: Config) -> None:
+    """Every arm shares the run's validation split, and only BC fine-tuning stages select.
+
+    Raises:
+        InputError: an arm overrides ``val_states``, or selects checkpoints with an algo that
+            does not fine-tune by ``Stage.train`` (``residual_rl``).
+    """
+    from crest_train.algos import ALGOS
+    from crest_train.algos.base import Stage
+    from crest_train.errors import InputError
+
+    for arm, algo in arm_algos(cfg).items():
+        if algo.val_states != cfg.algo.val_states:
+            raise InputError(
+                f"arms.{arm}.overrides: val_states is the run's validation split "
+                f"(algo.val_states={cfg.algo.val_states}), the same for every arm"
+            )
+        if algo.select_checkpoints and ALGOS.get(algo.name).train is not Stage.train:
+            raise InputError(
+                f"algo.select_checkpoints: arm {arm} ({algo.name}) does not fine-tune by BC, "
+                "so it has no fine-tuning checkpoints to select"
+            )
 
 
 def train_seed_root(seed: int, train_seed: int) -> int:

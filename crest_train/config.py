@@ -401,6 +401,26 @@ class AlgoConfig:
     in-process: OpenVLA-OFT behind its server, any remote policy): the stage collects its data,
     exports it (LIBERO-format HDF5 and a LeRobotDataset) and stops with the next commands; the
     fine-tuned server is re-audited by a later run with ``policy.url`` of the new server."""
+    select_checkpoints: int = 0
+    """Checkpoint selection on the validation split (issue 18; ``algos.selection``). 0 (the
+    default): the stage keeps its last fine-tuning step, as before. k >= 2: the weights are
+    copied after k evenly spaced fine-tuning steps (``j * finetune_steps // k``, j = 1..k; the
+    last is the plain result), each copy is run from the validation states (``val_states``) at
+    sigma 0 and the audit's sigmas up to ``audit.auc_upper`` (the audit's family, horizon and
+    seed count, noise seeds of its own), and the stage keeps the copy with the best validation
+    AUC[0, ``audit.auc_upper``] among those whose validation R_0 is non-inferior to the base's
+    (the audit's one-sided rule: Tango 95% bound of the paired drop <= ``audit.clean_margin``,
+    or no drop); when none is, the last copy, recorded as a fallback. Needs ``val_states`` >= 1
+    and ``finetune=inprocess``; costs k x (1 + n_seeds x sigmas) rollouts per validation
+    state per stage, plus the base's once per task."""
+    val_states: int = 0
+    """Train-side verified states held out as the validation split: the verified states of
+    whole train demos, the demos taken in an order drawn from the run's ``seed`` until at
+    least this many states are held out. Their demos start no episode of any arm (neither
+    their mid-task states nor their initial states) and they are never audit states (the audit
+    split is other demos); their demos stay in the BC data. 0 (the default): no split, every
+    verified train state is a reset state. The run's value holds for every arm (an arm may not
+    override it); the split is recorded in ``run_info.json`` (``validation``)."""
 
     def __post_init__(self) -> None:
         check(self.n_episodes >= 1, "algo.n_episodes", f"must be >= 1, got {self.n_episodes}")
@@ -441,6 +461,27 @@ class AlgoConfig:
             self.finetune in ("inprocess", "external"),
             "algo.finetune",
             f"must be inprocess or external, got '{self.finetune}'",
+        )
+        self._check_selection()
+
+    def _check_selection(self) -> None:
+        """``select_checkpoints`` is 0 or in [2, finetune_steps], with a validation split."""
+        k = self.select_checkpoints
+        non_negative(self, "val_states")
+        check(
+            k == 0 or 2 <= k <= self.finetune_steps,
+            "algo.select_checkpoints",
+            f"must be 0 (off) or 2..algo.finetune_steps={self.finetune_steps}, got {k}",
+        )
+        check(
+            k == 0 or self.val_states >= 1,
+            "algo.select_checkpoints",
+            "needs a validation split: set algo.val_states >= 1",
+        )
+        check(
+            k == 0 or self.finetune == "inprocess",
+            "algo.select_checkpoints",
+            "needs algo.finetune=inprocess (an external fine-tuning has no checkpoints here)",
         )
 
 

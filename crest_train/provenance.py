@@ -124,7 +124,19 @@ def identity_fields(record: dict) -> dict:
         fields["policy"].pop("inputs", None)
     fields["audit"] = {k: v for k, v in fields["audit"].items() if k not in STEPPING}
     fields["policy"] = {k: v for k, v in fields["policy"].items() if k not in RETRYING}
+    if isinstance(fields.get("algo"), dict):
+        fields["algo"] = _without_unused(fields["algo"])
     return fields
+
+
+LATER_ALGO_FIELDS = ("select_checkpoints", "val_states")
+"""Algo fields added after stages were first saved (issue 18's checkpoint selection): left
+out of the identities while 0 (off), so runs that do not select keep their hashes."""
+
+
+def _without_unused(algo: dict) -> dict:
+    """``algo`` without the :data:`LATER_ALGO_FIELDS` that are 0."""
+    return {k: v for k, v in algo.items() if not (k in LATER_ALGO_FIELDS and v == 0)}
 
 
 def config_hash(cfg: Config) -> str:
@@ -409,7 +421,7 @@ def stage_fields(cfg: Config, stage: str, parent: str, algo, train_seed: int) ->
             "stage": stage,
             "parent": parent,
             "train_seed": train_seed,
-            "algo": {**asdict(algo), "class": type(algo).__name__},
+            "algo": {**_without_unused(asdict(algo)), "class": type(algo).__name__},
             "config_hash": config_hash(cfg),
         }
     )

@@ -230,6 +230,20 @@ class TaskRun:
         """Where a stage's collection episodes run (``algos.base.StageContext.pool``)."""
         return self.env_pool()
 
+    def _demo_pool(self, cfg: Config) -> object:
+        """The pool scripted demos are generated on, or None (generated in this process).
+
+        Only a worker pool (``audit.executor`` not serial) of envs bitwise the env the demos
+        are recorded in: no cameras (the expert reads no images), no ``task.fast_osc`` (the
+        demo cache records on the stock step), no user file (``demos.path``: nothing to
+        generate).
+        """
+        if cfg.demos.path or self.view.cameras or cfg.task.fast_osc:
+            return None
+        if self._executor(cfg.audit)[0] == "serial":
+            return None
+        return self.rollout_envs(cfg.audit)
+
     def check_view(self) -> None:
         """Build the first env now: a camera the task lacks stops before any rollout.
 
@@ -288,6 +302,7 @@ class TaskRun:
             self.view.horizon,
             progress,
             replay=self.replay,
+            pool=self._demo_pool(cfg),
         )
         if self.view.cameras and _trains_here(cfg):
             self.train_demos = self.demos_with_images(cfg, progress)

@@ -66,6 +66,9 @@ class StageContext:
     run_dir: Path | None = None
     command: str = ""
     """The run's command line (an external stage's re-audit command is built from it)."""
+    selector: object = None
+    """The task's validation selector (``algos.selection.Selector``, with the base's validation
+    rows run) when ``algo.select_checkpoints`` >= 2; None otherwise."""
 
 
 @dataclass
@@ -102,13 +105,17 @@ class Stage:
 
         With ``algo.finetune=external`` the stage collects, exports the data and returns
         ``StageResult(policy=None, info={"external": ...})`` instead of fine-tuning
-        (``algos.external.train_external``).
+        (``algos.external.train_external``). With ``algo.select_checkpoints`` = k >= 2 the
+        weights are copied after k evenly spaced fine-tuning steps and the policy ends with
+        the one ``ctx.selector`` keeps on the validation split (``algos.selection``; its
+        record is ``info["selection"]``); with 0 the fine-tuning is as before, bitwise.
         """
         if getattr(self.cfg, "finetune", "inprocess") == "external":
             from crest_train.algos.external import train_external
 
             budget, info, new = train_external(self, ctx)
             return StageResult(None, budget, info, new)
+        from crest_train.algos.selection import checkpoint_steps, weight_snapshots
         from crest_train.datasets.generate import concat_bc
         from crest_train.policies.bc import train_bc
 
@@ -119,16 +126,18 @@ class Stage:
         if new and new["action"].size:
             parts.append(new)
         data = concat_bc(*parts) if len(parts) > 1 else ctx.demo_data
-        losses = train_bc(
-            ctx.policy,
-            data,
-            steps=self.cfg.finetune_steps,
-            batch_size=self.cfg.batch_size,
-            seed=ctx.seed,
-            lr=self.cfg.lr,
-            progress=ctx.progress,
-            stage=f"{ctx.stage_name or self.name} fine-tuning",
-        )
+        steps = checkpoint_steps(self.cfg.finetune_steps, self.cfg.select_checkpoints)
+        with weight_snapshots(ctx.policy, steps) as snapshots:
+            losses = train_bc(
+                ctx.policy,
+                data,
+                steps=self.cfg.finetune_steps,
+                batch_size=self.cfg.batch_size,
+                seed=ctx.seed,
+                lr=self.cfg.lr,
+                progress=ctx.progress,
+                stage=f"{ctx.stage_name or self.name} fine-tuning",
+            )
         budget = {**budget, "grad_steps": self.cfg.finetune_steps}
         n_new = int(new["action"].shape[0]) if new else 0
         info = {"new_samples": n_new, "train_samples": int(data["action"].shape[0])}
@@ -138,6 +147,10 @@ class Stage:
         info["loss_last"] = float(np.mean(losses[-k:]))
         if getattr(self, "last_resets", None) is not None:
             info["resets"] = self.last_resets
+        if steps:
+            from crest_train.algos.selection import select_snapshot
+
+            info["selection"] = select_snapshot(ctx, snapshots, steps)
         return StageResult(ctx.policy, budget, info, new)
 
 
@@ -153,6 +166,8 @@ def stage_context(
     progress: bool = True,
     run_dir=None,
     command: str = "",
+    validation=None,
+    selector=None,
 ) -> StageContext:
     """What round ``i`` of ``arm`` may use on one task of a run.
 
@@ -173,16 +188,20 @@ def stage_context(
         progress: show progress bars.
         run_dir: the run directory (external stages).
         command: the run's command line (an external stage builds its re-audit from it).
+        validation: the task's validation split (``algos.selection.ValSplit``): its demos
+            start no episode (neither their verified states nor their initial states); None:
+            every train state and demo is a reset source.
+        selector: the task's validation selector (``StageContext.selector``).
     """
+    from crest_train.algos.selection import without_validation
     from crest_train.datasets.generate import bc_arrays
     from crest_train.states.labellers import LABELLERS
     from crest_train.states.verified import RESET_STATES, at_phases
 
+    resets, starts = without_validation(run.resets, run.train_demos, validation)
     ctx = StageContext(
         policy=policy,
-        resets=RESET_STATES.get(algo.resets)(
-            at_phases(run.resets, algo.reset_phases), run.train_demos, algo
-        ),
+        resets=RESET_STATES.get(algo.resets)(at_phases(resets, algo.reset_phases), starts, algo),
         make_env=run.make_env,
         # the labeller travels to the env workers: the demos without their observations
         expert=LABELLERS.get(algo.expert)(run.task, [replace(d, obs={}) for d in run.train_demos]),
@@ -198,6 +217,7 @@ def stage_context(
         run_dir=run_dir,
         command=command,
         pool=run.stage_pool() if hasattr(run, "stage_pool") else None,
+        selector=selector,
     )
     if algo.fragility_weighted:
         ctx.fragility = task_fragility(rows_path, run.task, parent)

@@ -128,6 +128,10 @@ def _apply_caught(fn: Callable, env: SimEnv, slot: dict, arg: Any) -> Any:
         return _Raised(exc, tb)
 
 
+def _same(arg: Any) -> Any:
+    return arg
+
+
 def _unwrap(results: list) -> list:
     """Results of ``apply``; the first carried exception is raised.
 
@@ -146,9 +150,12 @@ class WorkerEnvs:
     Args:
         make_env: builds one env (picklable).
         n: how many envs.
+        copy_args: give each ``apply`` function a deep copy of its argument (a Ray actor's:
+            Ray hands out read-only, zero-copy arrays, which ``mujoco.mj_setState`` refuses;
+            a process worker's arguments are fresh, writeable unpickled objects already).
     """
 
-    def __init__(self, make_env: Callable[[], SimEnv], n: int):
+    def __init__(self, make_env: Callable[[], SimEnv], n: int, copy_args: bool = False):
         from crest_train import faults
 
         faults.disable()  # a run's fault points count in the run's process, not here
@@ -157,6 +164,7 @@ class WorkerEnvs:
         self.envs = [make_env() for _ in range(n)]
         self.slots: list[dict] = [{} for _ in range(n)]
         """Per-env state an ``apply`` function keeps between calls (an expert, an episode)."""
+        self.copy_args = copy_args
 
     def ready(self) -> int:
         """Number of envs (a Ray actor's readiness probe)."""
@@ -190,11 +198,8 @@ class WorkerEnvs:
         An exception is returned (as :class:`_Raised`), not raised, so the caller re-raises
         the function's own error.
         """
-        # Ray hands out read-only, zero-copy arrays, which ``mujoco.mj_setState`` refuses
-        return [
-            _apply_caught(fn, self.envs[i], self.slots[i], copy.deepcopy(arg))
-            for i, fn, arg in items
-        ]
+        own = copy.deepcopy if self.copy_args else _same
+        return [_apply_caught(fn, self.envs[i], self.slots[i], own(arg)) for i, fn, arg in items]
 
     def close(self) -> None:
         """Close every env."""
@@ -278,6 +283,22 @@ class _PoolBase:
     def heads(self) -> list[int]:
         """One env id per worker (its first env): where ``pool_map`` runs its items."""
         return [ids[0] for ids in self.layout]
+
+    def _submit(self, w: int, fn: Callable, args: Sequence[Any]) -> None:
+        """Start ``fn(env, slot, arg)`` for each of ``args`` on worker ``w``'s first env.
+
+        Returns at once; :meth:`_reply` gives the results. One call per worker at a time.
+        """
+        raise NotImplementedError
+
+    def _reply(self) -> tuple[int, list]:
+        """Wait for the first submitted call to finish: (worker, its raw ``apply`` results).
+
+        Raises:
+            WorkerDied: a worker with a call in flight died (the pool is closed).
+            WorkerError: a worker's ``apply`` itself failed; the other calls are drained.
+        """
+        raise NotImplementedError
 
     def renders(self) -> list[int]:
         """Each env's ``renders`` counter (camera images rendered so far), in env order."""
@@ -420,12 +441,13 @@ class EnvPool(_PoolBase):
         self._ctx = mp.get_context(context)
         self._conns: list = []
         self._procs: list = []
+        self._in_flight: set[int] = set()
         self._spawn()
 
     def _spawn(self) -> None:
         """Start one process per worker and wait until each has built its envs."""
         ctx, make_env = self._ctx, self._make_env
-        self._conns, self._procs = [], []
+        self._conns, self._procs, self._in_flight = [], [], set()
         try:
             for w, ids in enumerate(self.layout):
                 parent, child = ctx.Pipe()
@@ -495,6 +517,31 @@ class EnvPool(_PoolBase):
             if status != "ok":
                 raise WorkerError(self._failed(w, f"'{method}'", payload))
         return {w: payload for w, (_, payload) in replies.items()}
+
+    def _submit(self, w: int, fn: Callable, args: Sequence[Any]) -> None:
+        self._send(w, ("apply", [(0, fn, a) for a in args]))
+        self._in_flight.add(w)
+
+    def _reply(self) -> tuple[int, list]:
+        from multiprocessing.connection import wait
+
+        while True:
+            ready = wait([self._conns[w] for w in sorted(self._in_flight)], timeout=_POLL_S)
+            if ready:
+                w = self._conns.index(ready[0])
+                break
+            for w in sorted(self._in_flight):
+                if not self._procs[w].is_alive():
+                    self._in_flight.clear()
+                    raise self._died(w, "'apply'")
+        self._in_flight.discard(w)
+        status, payload = self._recv_raw(w, "'apply'")
+        if status != "ok":
+            while self._in_flight:  # keep the pipes in step before raising
+                v = self._in_flight.pop()
+                self._recv_raw(v, "'apply'")
+            raise WorkerError(self._failed(w, "'apply'", payload))
+        return w, payload
 
     def close(self) -> None:
         """Ask every live worker to close its envs, then end the processes (idempotent)."""
@@ -569,6 +616,7 @@ class RayEnvPool(_PoolBase):
         self._init_kwargs = init_kwargs
         self._owns_ray = False
         self._actors: list = []
+        self._in_flight: dict[int, Any] = {}
         self._spawn()
 
     def _spawn(self) -> None:
@@ -580,9 +628,10 @@ class RayEnvPool(_PoolBase):
                 kwargs.setdefault("include_dashboard", False)  # a local Ray, started here
             ray.init(**kwargs)
             self._owns_ray = True
+        self._in_flight = {}
         # SPREAD: one actor per node before two on one (Ray's default packs the driver's node)
         actor = ray.remote(num_cpus=self._num_cpus, scheduling_strategy="SPREAD")(WorkerEnvs)
-        self._actors = [actor.remote(self._make_env, len(ids)) for ids in self.layout]
+        self._actors = [actor.remote(self._make_env, len(ids), True) for ids in self.layout]
         try:
             self._get({w: a.ready.remote() for w, a in enumerate(self._actors)}, "startup")
         except BaseException:
@@ -618,6 +667,23 @@ class RayEnvPool(_PoolBase):
             w: getattr(self._actors[w], method).remote(items) for w, items in per_worker.items()
         }
         return self._get(refs, f"'{method}'")
+
+    def _submit(self, w: int, fn: Callable, args: Sequence[Any]) -> None:
+        self._in_flight[w] = self._actors[w].apply.remote([(0, fn, a) for a in args])
+
+    def _reply(self) -> tuple[int, list]:
+        ready, _ = self._ray.wait(list(self._in_flight.values()), num_returns=1)
+        w = next(w for w, ref in self._in_flight.items() if ref == ready[0])
+        ref = self._in_flight.pop(w)
+        try:
+            return w, self._get({w: ref}, "'apply'")[w]
+        except WorkerError:
+            others, self._in_flight = list(self._in_flight.values()), {}
+            self._ray.wait(others, num_returns=len(others))  # drained before raising
+            raise
+        except WorkerDied:
+            self._in_flight = {}
+            raise
 
     def _stop_actors(self) -> None:
         """Close the live actors' envs and kill every actor."""
@@ -661,8 +727,9 @@ def pool_map(
     For work that is a pure function of its item given an exact restore (building and
     verifying candidate states, official starts, oracle rollouts, DART episodes): the results
     do not depend on which env ran an item, so they are the serial ones whatever the pool.
-    Items go out in rounds: worker ``w`` gets ``chunk`` consecutive items per round (keep a
-    demo's items together: one model per worker), rounds run one after the other.
+    Items go out in chunks of ``chunk`` consecutive items (keep a demo's items together: one
+    model per chunk): on worker processes and Ray actors each chunk goes to the first free
+    worker (:func:`_map_queued`), in this process one after the other.
 
     Args:
         pool: an env pool (``make_env_pool``) or :class:`InProcessEnvs`.
@@ -672,39 +739,95 @@ def pool_map(
         chunk: consecutive items per worker per round.
         desc: progress-bar label.
         progress: show a progress bar.
-        on_result: called here with each result, in item order, as its round finishes.
-        max_restarts: how often a worker death may restart the pool (the round reruns).
+        on_result: called here with each result, in item order, as soon as it and every
+            earlier one are done.
+        max_restarts: how often a worker death may restart the pool (the unfinished work
+            reruns).
 
     Raises:
         the exception ``fn`` raised; WorkerDied after ``max_restarts`` restarts.
     """
     heads = pool.heads()
+    with tqdm(total=len(items), desc=desc, disable=not progress, leave=False) as bar:
+        if isinstance(pool, _PoolBase) and len(heads) > 1:
+            return _map_queued(pool, fn, items, chunk, bar, on_result, max_restarts)
+        return _map_rounds(pool, fn, items, chunk, bar, on_result, max_restarts)
+
+
+def _map_rounds(pool, fn, items, chunk, bar, on_result, max_restarts) -> list:
+    """``pool_map`` in rounds: worker ``w`` gets ``chunk`` items per round (in-process pools)."""
+    heads = pool.heads()
     per_round = max(1, int(chunk)) * len(heads)
     out: list = []
     restarts = 0
-    with tqdm(total=len(items), desc=desc, disable=not progress, leave=False) as bar:
-        for r0 in range(0, len(items), per_round):
-            block = items[r0 : r0 + per_round]
-            size = -(-len(block) // len(heads))  # spread a short last round over every worker
-            calls = [(heads[j // size], item) for j, item in enumerate(block)]
-            while True:
-                try:
-                    results = pool.apply(fn, calls)
-                    break
-                except WorkerDied as exc:
-                    if restarts >= max_restarts:
-                        raise WorkerDied(f"{exc}; gave up after {restarts} restarts") from exc
-                    restarts += 1
-                    log.warning(
-                        "%s; restart %d of %d: rerunning its round", exc, restarts, max_restarts
-                    )
-                    pool.restart()
-            for r in results:
-                if on_result is not None:
-                    on_result(r)
-            out += results
-            bar.update(len(block))
+    for r0 in range(0, len(items), per_round):
+        block = items[r0 : r0 + per_round]
+        size = -(-len(block) // len(heads))  # spread a short last round over every worker
+        calls = [(heads[j // size], item) for j, item in enumerate(block)]
+        while True:
+            try:
+                results = pool.apply(fn, calls)
+                break
+            except WorkerDied as exc:
+                restarts = _restart(pool, exc, restarts, max_restarts)
+        for r in results:
+            if on_result is not None:
+                on_result(r)
+        out += results
+        bar.update(len(block))
     return out
+
+
+def _restart(pool, exc: WorkerDied, restarts: int, max_restarts: int) -> int:
+    """Restart ``pool`` after ``exc`` (its count so far ``restarts``); the new count."""
+    if restarts >= max_restarts:
+        raise WorkerDied(f"{exc}; gave up after {restarts} restarts") from exc
+    restarts += 1
+    log.warning("%s; restart %d of %d: rerunning its work", exc, restarts, max_restarts)
+    pool.restart()
+    return restarts
+
+
+def _map_queued(pool, fn, items, chunk, bar, on_result, max_restarts) -> list:
+    """``pool_map`` on worker processes / actors: each chunk goes to the first free worker.
+
+    Chunks of ``chunk`` consecutive items are handed out in item order, one per worker at a
+    time, so a worker with short items is not held up by one with long items (no rounds).
+    Results are pure functions of their items, so they are the rounds' whatever worker ran
+    which. After an item raised, no later chunk is handed out; the chunks in flight finish
+    and the first error in item order is raised. A worker death restarts the pool and reruns
+    the chunks not yet done.
+    """
+    size = max(1, int(chunk))
+    chunks = [items[i : i + size] for i in range(0, len(items), size)]
+    done: dict[int, list] = {}
+    emitted, restarts, failed = 0, 0, False
+    while len(done) < len(chunks) and not failed:
+        todo = iter([c for c in range(len(chunks)) if c not in done])
+        busy: dict[int, int] = {}
+        try:
+            for w in range(pool.n_workers):
+                c = next(todo, None)
+                if c is None:
+                    break
+                pool._submit(w, fn, chunks[c])
+                busy[w] = c
+            while busy:
+                w, results = pool._reply()
+                done[busy.pop(w)] = results
+                bar.update(len(results))
+                failed = failed or any(isinstance(r, _Raised) for r in results)
+                nxt = None if failed else next(todo, None)
+                if nxt is not None:
+                    pool._submit(w, fn, chunks[nxt])
+                    busy[w] = nxt
+                while not failed and emitted in done:
+                    for r in done[emitted] if on_result is not None else ():
+                        on_result(r)
+                    emitted += 1
+        except WorkerDied as exc:
+            restarts = _restart(pool, exc, restarts, max_restarts)
+    return _unwrap([r for c in sorted(done) for r in done[c]])
 
 
 def machine_cores() -> int:

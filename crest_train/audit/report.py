@@ -653,6 +653,47 @@ def arm_seed_section(metrics: dict) -> list[str]:
     return lines
 
 
+def selection_section(info: dict) -> list[str]:
+    """Checkpoint selection on the validation split: each stage's candidates and the kept one.
+
+    From ``run_info.json``'s ``selection`` (stage -> task -> ``algos.selection`` record); empty
+    when no stage selected.
+    """
+    sel = info.get("selection") or {}
+    if not sel:
+        return []
+    head = ["stage", "task", "candidate", "val R_0", "val AUC", "R_0 drop (bound)"]
+    head += ["non-inferior", "kept"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    notes = []
+    for stage, per in sel.items():
+        for task, rec in per.items():
+            b = rec["base"]
+            lines.append(
+                f"| `{stage}` | {task} | base | {_frac(b['r0'])} | {_f(b['auc'])} | — | — | |"
+            )
+            for c in rec["candidates"]:
+                drop = "—" if c.get("upper") is None else f"{c['drop']:+.3f} ({c['upper']:.3f})"
+                kept = "**kept**" if c["name"] == rec["kept"] else ""
+                lines.append(
+                    f"| `{stage}` | {task} | {c['name']} | {_frac(c['r0'])} | {_f(c['auc'])} | "
+                    f"{drop} | {'yes' if c['non_inferior'] else 'no'} | {kept} |"
+                )
+            if rec["fallback"]:
+                notes.append(f"- `{stage}` {task}: fallback: {rec['reason']}.")
+    first = next(iter(next(iter(sel.values())).values()))
+    lines += [""] + notes + ([""] if notes else [])
+    lines.append(
+        f"Each stage kept one of its fine-tuning checkpoints by its validation rollouts "
+        f"({first['val_states']} train-side verified states of held-out train demos, which start "
+        "no episode and are never audit states; sigma "
+        f"{', '.join(f'{x:g}' for x in first['sigmas'])} x {first['n_seeds']} seed(s), noise "
+        f"seeds of their own): {first['rule']}. The audit above measures the kept one. Rows: "
+        "`validation_rows.jsonl`; records: `selection.json`."
+    )
+    return lines
+
+
 def joint_limit_warnings(metrics: dict) -> list[str]:
     """One warning line per perturbed sigma whose rows pushed an arm joint past its limit."""
     out = []
@@ -754,6 +795,9 @@ def render_markdown(metrics: dict, info: dict) -> str:
     arms = arm_seed_section(metrics)
     if arms:
         out += ["## Arms over training seeds", ""] + arms + [""]
+    selection = selection_section(info)
+    if selection:
+        out += ["## Checkpoint selection (validation split)", ""] + selection + [""]
     if info.get("base_training"):
         out += ["## Base policy training", "", "| task | demos | frames | BC steps | time (s) |"]
         out += ["|---|---|---|---|---|"]

@@ -79,13 +79,21 @@ def generate_demos(
     max_attempts_factor: int = 3,
     progress: bool = True,
     expert_for_seed: Callable[[int], object] | None = None,
+    pool=None,
 ) -> list[Demo]:
     """Record ``n`` successful expert demos from seeds ``seed, seed + 1, ...``.
 
     Seeds whose episode fails are skipped (their count is in each demo's ``seed`` gaps).
     ``expert_for_seed(s)``, when given, builds the expert for seed ``s`` (seeded per-demo
-    variations); otherwise ``expert`` records every demo.
+    variations); otherwise ``expert`` records every demo. With ``pool`` (an env pool whose
+    envs ``make_env`` would build: the same observations) the episodes run in its workers,
+    as many seeds per round as demos are missing, with
+    the same demos: each is a function of its seed alone (``env.reset(seed)``, the expert
+    reset), and the successes are kept in seed order; ``expert`` and ``expert_for_seed``
+    must then pickle.
     """
+    if pool is not None:
+        return _generate_on(pool, expert, n, seed, max_attempts_factor, progress, expert_for_seed)
     env = make_env()
     demos: list[Demo] = []
     s = seed
@@ -101,6 +109,40 @@ def generate_demos(
         s += 1
     bar.close()
     env.close()
+    return demos
+
+
+def _record_seed(env: SimEnv, slot: dict, item: tuple) -> Demo | None:
+    """One seed's episode beside an env (``pool_map``): ``item = (expert, factory, seed)``."""
+    expert, expert_for_seed, seed = item
+    who = expert_for_seed(seed) if expert_for_seed is not None else expert
+    return record_expert_demo(env, who, seed, "demo")
+
+
+def _generate_on(pool, expert, n, seed, max_attempts_factor, progress, expert_for_seed):
+    """:func:`generate_demos` on an env pool: as many seeds per round as demos are missing."""
+    from dataclasses import replace
+
+    from crest_train.audit.executor import pool_map
+
+    width = len(pool.heads())
+    demos: list[Demo] = []
+    s, last = seed, seed + n * max_attempts_factor
+    bar = tqdm(total=n, desc="demos", disable=not progress)
+    while len(demos) < n:
+        if s >= last:
+            raise RuntimeError(f"expert succeeded on only {len(demos)}/{s - seed} seeds")
+        seeds = range(s, min(s + max(width, n - len(demos)), last))
+        items = [(expert, expert_for_seed, k) for k in seeds]
+        chunk = -(-len(items) // width)  # one round: every worker records its share in order
+        for k, demo in zip(seeds, pool_map(pool, _record_seed, items, chunk), strict=True):
+            s = k + 1
+            if demo is not None:
+                demos.append(replace(demo, name=f"demo_{len(demos)}"))
+                bar.update(1)
+                if len(demos) == n:
+                    break
+    bar.close()
     return demos
 
 

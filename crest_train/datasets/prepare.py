@@ -46,30 +46,27 @@ def _drop_partial(path: Path) -> None:
 
 
 def _generate_into(
-    d: DemoConfig, task: str, horizon: int, make_env, path: Path, progress: bool
+    d: DemoConfig, task: str, horizon: int, make_env, path: Path, progress: bool, pool=None
 ) -> None:
-    """Scripted demos of ``task`` into ``path``: copied from the demo cache, or generated."""
-    from crest_train.datasets.cache import cached_demos
-    from crest_train.datasets.generate import generate_demos
+    """Scripted demos of ``task`` into ``path``: copied from the demo cache, or generated.
+
+    Varied or not (``tasks.variation.demo_variation_on(task, d.variation)``), the cache holds
+    them under their own key; it holds default-horizon demos only.
+    """
+    from crest_train.datasets.cache import cached_demos, scripted_demos
     from crest_train.datasets.robomimic_hdf5 import write_demos
-    from crest_train.tasks import make_expert
+    from crest_train.tasks.variation import demo_variation_on
 
     n = d.n_train + d.n_audit
-    varied = None
-    if d.variation:
-        from crest_train.tasks.variation import make_varied_expert
-
-        def varied(s: int):
-            return make_varied_expert(task, s)
-
-    if d.cache and not d.variation and not horizon:  # the cache holds default-horizon demos
+    varied = demo_variation_on(task, d.variation)
+    if d.cache and not horizon:
         tmp = path.with_name(path.name + ".partial")
-        shutil.copyfile(cached_demos(task, n, d.seed, progress=progress), tmp)
+        shutil.copyfile(
+            cached_demos(task, n, d.seed, progress=progress, variation=varied, pool=pool), tmp
+        )
         tmp.replace(path)  # atomic: a killed copy never leaves a half demo file
         return
-    demos = generate_demos(
-        make_env, make_expert(task), n, d.seed, progress=progress, expert_for_seed=varied
-    )
+    demos = scripted_demos(make_env, task, n, d.seed, varied, progress, pool)
     env = make_env()
     write_demos(path, env.env_args(), demos)
     env.close()
@@ -84,6 +81,7 @@ def prepare_demos(
     progress: bool = True,
     *,
     replay: dict | None = None,
+    pool=None,
 ):
     """The task's demos (``d.path``, or scripted ones in ``task_dir``), split train / audit.
 
@@ -98,6 +96,9 @@ def prepare_demos(
         replay: filled with ``replay_check``'s summary for a user's file (``demos``,
             ``succeeded``, ``excluded``, ``max_state_deviation``, ``per_demo``; also written
             to ``task_dir/demo_replay.json``); left empty when no demo needed a replay.
+        pool: an env pool whose envs are bitwise the task's default env with the run's
+            horizon (no cameras, no ``task.fast_osc``): scripted demos are generated in its
+            workers (``generate_demos``, the same demos); None: in this process.
 
     A user's file is checked against this install first (``check_file_env``), its demos
     recorded elsewhere are replayed once in ``make_env()`` (which should be the file's env,
@@ -118,7 +119,7 @@ def prepare_demos(
         path = task_dir / "demos.hdf5"
         _drop_partial(path)
         if not path.exists():
-            _generate_into(d, task, horizon, make_env, path, progress)
+            _generate_into(d, task, horizon, make_env, path, progress, pool)
             faults.point("demos.saved")
     if d.path:  # the file's env and task are checked before any env is built
         file_task, libero = _file_task(path)

@@ -562,7 +562,9 @@ class RobosuiteEnv:
             self._rebuild(state.model_xml)
         self._xml_source = None
         model, data = self._mj()
-        mujoco.mj_setState(model, data, state.mujoco, mujoco.mjtState.mjSTATE_INTEGRATION)
+        # a read-only array (a Ray result's zero-copy arrays) is refused by mj_setState
+        qs = state.mujoco if state.mujoco.flags.writeable else state.mujoco.copy()
+        mujoco.mj_setState(model, data, qs, mujoco.mjtState.mjSTATE_INTEGRATION)
         self._set_extras(state.extras)
         return self.observation()
 

@@ -26,6 +26,11 @@ attribute are simply not offset.
 
 Defaults: ``default_variation(task)``: the task plugin's ``Task.variation``, else
 ``DEFAULT_VARIATION`` (door: without the heading change), measured in experiments/experts.md.
+The experts' own ``vary`` adds task-specific draws there (pick_place_can: a hand heading per
+stage and a carry waypoint; door: a tilt of the lever grasp), so that same-phase demo states
+spread well beyond the audit's smallest perturbation. ``demo_variation_on(task, flag)``:
+whether a run's scripted demos are varied (``demos.variation``; unset: on for the tasks in
+``VARIED_BY_DEFAULT``).
 """
 
 from __future__ import annotations
@@ -109,6 +114,22 @@ def default_variation(task: str) -> DemoVariation:
     """The default ``DemoVariation`` of ``task``: its plugin's, else ``DEFAULT_VARIATION``."""
     plugin = TASKS.find(task)
     return DEFAULT_VARIATION if plugin is None or plugin.variation is None else plugin.variation
+
+
+VARIED_BY_DEFAULT = frozenset({"lift", "stack", "pick_place_can", "door"})
+"""Tasks whose demos are varied unless ``demos.variation`` says otherwise: the built-in
+robosuite tasks, where the varied experts' success and the audit's scale were measured
+(experiments/experts.md, "Demos that make 'small' small")."""
+
+
+def demo_variation_on(task: str, flag: bool | None) -> bool:
+    """Whether ``task``'s scripted demos are varied.
+
+    Args:
+        task: the task name.
+        flag: ``demos.variation``: True / False decide; None: ``task in VARIED_BY_DEFAULT``.
+    """
+    return task in VARIED_BY_DEFAULT if flag is None else bool(flag)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ the restart (``SPREAD``).
 """
 
 import contextlib
+import functools
 import json
 import os
 import shutil
@@ -216,3 +217,113 @@ def test_two_node_cluster_gives_serial_rows_with_an_actor_killed(cluster, tmp_pa
     assert sorted(a.files) == sorted(b.files) and a.files
     for k in a.files:
         assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+
+
+def _phases(demos, policy, data):
+    """name -> fn(pool) -> a comparable result: every phase a run steps envs in (#20 item 1)."""
+    from crest_train.algos import ALGOS
+    from crest_train.algos.base import StageContext
+    from crest_train.algos.dagger import DaggerConfig
+    from crest_train.algos.dart import DartConfig
+    from crest_train.algos.filtered_bc import FilteredBCConfig
+    from crest_train.algos.residual_rl import ResidualRLConfig
+    from crest_train.audit.auditor import AuditPlan, oracle_jobs
+    from crest_train.audit.phases import official_starts_on, oracle_rows_on, verified_set_on
+    from crest_train.audit.policy_states import harvest
+    from crest_train.tasks import make_env, make_expert
+
+    env0, kept = make_env("lift"), []
+
+    def verification(pool):
+        cands, verdicts, k = verified_set_on(pool, demos, [0.5, 0.75], 10, False)
+        kept[:] = k
+        return [(c.state_id, c.state.flat.tolist()) for c in cands], [repr(v) for v in verdicts]
+
+    def starts(pool):
+        return [(s, st.flat.tolist()) for s, st in official_starts_on(pool, env0, 3, 100_000)]
+
+    def oracles(pool):
+        plan = AuditPlan(kept[:2], "robot_joint", [0.03], 1, 10, 0, "h")
+        ks, by_name = {c.state_id: (c.demo, c.k) for c in kept}, {d.name: d for d in demos}
+        out = []
+        for kind in ("oracle_suffix", "oracle_tracking"):
+            out += oracle_rows_on(pool, oracle_jobs(plan, kind), by_name, ks, kind, False)
+        return out
+
+    def reached(pool):
+        got = harvest(pool, policy, official_starts_on(pool, env0, 3, 100_000), [0.5], 40)
+        return [(c.state_id, c.k, c.state.flat.tolist()) for c in got]
+
+    def ctx(pool):
+        return StageContext(
+            policy=policy,
+            resets=kept,
+            make_env=functools.partial(make_env, "lift"),
+            expert=make_expert("lift"),
+            demo_data=data,
+            seed=7,
+            progress=False,
+            pool=pool,
+        )
+
+    def collect(name, cfg):
+        def run(pool):
+            data, budget = ALGOS.make(name, cfg).collect(ctx(pool))
+            return budget, {k: v.tolist() for k, v in data.items()}
+
+        return run
+
+    def residual(pool):
+        cfg = ResidualRLConfig(
+            reset_sigmas=[0.03], buffer_steps=5, rl_frames=60, rl_frames_per_batch=30,
+            ppo_epochs=1, ppo_minibatch=30, curriculum_threshold=0.0,
+        )  # fmt: skip
+        out = ALGOS.make("residual_rl", cfg).train(ctx(pool))
+        weights = {k: v.tolist() for k, v in out.policy.net.state_dict().items()}
+        return out.budget, out.info["losses"], weights
+
+    small = {"n_episodes": 3, "reset_sigmas": [0.03], "buffer_steps": 5}
+    return {
+        "verification": verification,
+        "official starts": starts,
+        "oracles": oracles,
+        "policy-reached harvest": reached,
+        "DART": collect("dart", DartConfig(**small, action_noise=0.1)),
+        "DAgger": collect("dagger", DaggerConfig(**small, beta=0.5)),
+        "filtered BC": collect("filtered_bc", FilteredBCConfig(**small)),
+        "residual RL": residual,
+    }
+
+
+def test_every_phase_on_the_cluster_gives_this_process_results(cluster):
+    """Verification, official starts, both oracles, the policy-reached harvest and every
+    stage's collection (DART, DAgger, filtered BC, residual RL's PPO) on env actors spread over
+    both nodes equal the same phases on envs in this process, bitwise."""
+    from crest_train.audit.executor import InProcessEnvs, RayEnvPool
+    from crest_train.datasets.generate import bc_arrays, generate_demos
+    from crest_train.envs.base import ENV_STATE_KEY, STATE_KEY
+    from crest_train.policies import POLICIES
+    from crest_train.policies.bc import train_bc
+    from crest_train.tasks import make_env, make_expert
+
+    demos = generate_demos(
+        lambda: make_env("lift"), make_expert("lift"), 2, seed=21, progress=False
+    )
+    data = bc_arrays(demos, (STATE_KEY, ENV_STATE_KEY))
+    policy = POLICIES.make("crest_mlp", data=data, seed=0)
+    train_bc(policy, data, steps=100, batch_size=64, seed=0, progress=False)
+    phases = _phases(demos, policy, data)
+    here = InProcessEnvs([make_env("lift") for _ in range(3)], owns=True)
+    on_ray = RayEnvPool(functools.partial(make_env, "lift"), 3, 2)
+    mine, theirs = {}, {}
+    try:
+        nodes = {a["Address"]["NodeID"] for a in _env_actors() if a["State"] == "ALIVE"}
+        for name, fn in phases.items():  # each phase on both before the next (same policy)
+            mine[name], theirs[name] = fn(here), fn(on_ray)
+    finally:
+        here.close()
+        on_ray.close()
+    assert nodes == {cluster[1], cluster[2]}
+    for name in phases:
+        assert json.dumps(theirs[name], default=repr) == json.dumps(mine[name], default=repr), name
+    assert mine["verification"][0] and mine["oracles"] and mine["DART"][1]["action"]

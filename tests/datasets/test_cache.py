@@ -46,3 +46,24 @@ def test_default_cache_dir_env(monkeypatch, tmp_path):
     assert cache.default_cache_dir() == tmp_path / "demos"
     monkeypatch.delenv(cache.CACHE_ENV)
     assert cache.default_cache_dir().parts[-2:] == ("crest_train", "demos")
+
+
+def test_cache_holds_varied_demos_bitwise_equal_to_generated_ones(tmp_path):
+    import numpy as np
+
+    from crest_train.tasks import make_env
+
+    path = cache.cached_demos("lift", 2, 0, cache_dir=tmp_path, progress=False, variation=True)
+    assert "_varied_" in path.name
+    assert path == cache.cache_path("lift", 2, 0, tmp_path, variation=True)
+    assert path != cache.cache_path("lift", 2, 0, tmp_path)
+    assert cache.code_hash("lift", variation=True) != cache.code_hash("lift")
+    fresh = cache.scripted_demos(lambda: make_env("lift"), "lift", 2, 0, True, progress=False)
+    plain = cache.scripted_demos(lambda: make_env("lift"), "lift", 1, 0, False, progress=False)
+    cached = read_demos(path)
+    assert len(cached) == 2
+    for a, b in zip(cached, fresh, strict=True):
+        assert a.name == b.name
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(cached[0].actions[:20], plain[0].actions[:20])
