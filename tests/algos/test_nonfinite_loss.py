@@ -15,23 +15,9 @@ from crest_train.errors import InputError, NonFiniteLossError
 from crest_train.policies import POLICIES
 from crest_train.policies import bc as bc_module
 from crest_train.policies.bc import train_bc
+from tests.algos.data import ENV_STATE, STATE, bc_data
 
 torch.set_num_threads(1)
-
-STATE, ENV_STATE = "observation.state", "observation.environment_state"
-
-
-def bc_data(episodes: int = 2, length: int = 20, seed: int = 0) -> dict[str, np.ndarray]:
-    """A made-up BC dataset of our keys (finite), ``episodes`` x ``length`` frames."""
-    rng = np.random.default_rng(seed)
-    n = episodes * length
-    return {
-        STATE: rng.normal(size=(n, 9)).astype(np.float32),
-        ENV_STATE: rng.normal(size=(n, 10)).astype(np.float32),
-        "action": rng.uniform(-1, 1, (n, 7)).astype(np.float32),
-        "episode_index": np.repeat(np.arange(episodes), length),
-        "frame_index": np.tile(np.arange(length), episodes),
-    }
 
 
 def with_value(data: dict, key: str, value: float, column: int = 0) -> dict:

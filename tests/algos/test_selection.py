@@ -29,10 +29,9 @@ from crest_train.audit.seed_stats import clean_drop_upper
 from crest_train.config import AlgoConfig, Config
 from crest_train.errors import InputError
 from crest_train.states.candidates import Candidate
+from tests.algos.data import bc_data
 
 torch.set_num_threads(1)
-
-STATE, ENV_STATE = "observation.state", "observation.environment_state"
 
 
 # ------------------------------------------------------------------------------ the rule
@@ -197,19 +196,6 @@ def test_checkpoint_steps_are_evenly_spaced_and_end_at_the_last_step():
     assert checkpoint_steps(2000, 2) == [1000, 2000]
     assert checkpoint_steps(1000, 3) == [333, 666, 1000]
     assert checkpoint_steps(3, 3) == [1, 2, 3]
-
-
-def bc_data(episodes: int = 2, length: int = 20, seed: int = 0) -> dict[str, np.ndarray]:
-    """A made-up BC dataset of our keys, ``episodes`` x ``length`` frames."""
-    rng = np.random.default_rng(seed)
-    n = episodes * length
-    return {
-        STATE: rng.normal(size=(n, 9)).astype(np.float32),
-        ENV_STATE: rng.normal(size=(n, 10)).astype(np.float32),
-        "action": rng.uniform(-1, 1, (n, 7)).astype(np.float32),
-        "episode_index": np.repeat(np.arange(episodes), length),
-        "frame_index": np.tile(np.arange(length), episodes),
-    }
 
 
 def policy():
