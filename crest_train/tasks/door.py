@@ -7,6 +7,13 @@ call: lever not held -> line up in front of the lever, move in open, close; leve
 latch not yet clear (lever turn below ``unlatch``) -> turn the lever down along its arc about
 the latch axis; otherwise -> pull the grip point along its arc about the door hinge while
 holding the lever turned. A lever that slips out is re-approached from wherever the door is.
+
+The lever is a bar: the fingers straddle it at an angle. The default expert approaches along
+the latch axis; the seeded variation (``vary``, ``DoorVariation``) draws a grasp point along
+the lever, a small tilt of the whole grasp about the lever's axis and a larger twist about the
+fingers' closing direction (the pads stay flat on the bar's faces, the bar crosses them
+obliquely; tilted, the fingers close across the box-shaped bar at an angle and the grasp
+contact flickers: the tilt stays small).
 """
 
 from __future__ import annotations
@@ -43,6 +50,26 @@ SPEC = TaskSpec(
 UP = np.array([0.0, 0.0, 1.0])
 
 
+@dataclass(frozen=True)
+class DoorVariation:
+    """Ranges of the door expert's own seeded variation (metres, radians).
+
+    Attributes:
+        grip_radius: (low, high) of the uniform change of the grasp point's distance from
+            the latch axis.
+        tilt: (low, high) of the uniform tilt of the grasp about the lever's axis (at
+            +-0.3 rad 20 of 70 seeds failed, e.g. re-grasping until the horizon).
+        twist: (low, high) of the uniform twist of the grasp about the fingers' closing
+            direction (the lever then crosses the fingers obliquely); most of the spread of
+            the grasped arm poses (experiments/experts.md, "Demos that make 'small' small";
+            +-0.8: 97 of 100 seeds; (-1.0, 0.5): 91, below ~-0.85 the hand stalls moving in).
+    """
+
+    grip_radius: tuple[float, float] = (-0.01, 0.01)
+    tilt: tuple[float, float] = (-0.15, 0.15)
+    twist: tuple[float, float] = (-0.8, 0.8)
+
+
 @dataclass
 class DoorExpertParams:
     """Gains and geometry of the door expert (metres, radians).
@@ -63,6 +90,10 @@ class DoorExpertParams:
         turn_step: lever-arc lead of the turning target per step.
         pull_step: hinge-arc lead of the pulling target per step.
         reopen_steps: steps spent opening and backing off after a close that caught nothing.
+        tilt: rotation of the whole grasp (approach, closing direction) about the lever's
+            axis, radians; 0: the approach along the latch axis (the default, bitwise).
+        twist: rotation of the grasp about the fingers' closing direction (after the tilt),
+            radians; 0: the lever square across the fingers (the default, bitwise).
     """
 
     pos_gain: float = 15.0
@@ -79,6 +110,8 @@ class DoorExpertParams:
     turn_step: float = 0.3
     pull_step: float = 0.15
     reopen_steps: int = 6
+    tilt: float = 0.0
+    twist: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -130,13 +163,20 @@ def _lever_dist(v: _View) -> float:
     return float(np.linalg.norm(local - nearest))
 
 
-def _grip_mat(v: _View) -> np.ndarray:
+def _grip_mat(v: _View, tilt: float = 0.0, twist: float = 0.0) -> np.ndarray:
     """Approach along the latch axis, fingers (grip-site x) closing across the lever (its z).
 
     Of the two symmetric hand flips, the one whose wrist (joint 7) stays inside its range
-    through the lever turn from robosuite's initial pose.
+    through the lever turn from robosuite's initial pose. ``tilt`` (radians) turns that
+    frame about the lever's axis (the latch frame's x): the fingers still straddle the bar;
+    ``twist`` (radians) then turns it about its own closing direction (its x).
     """
-    return np.column_stack([-v.latch_mat[:, 2], -v.latch_mat[:, 0], v.latch_mat[:, 1]])
+    mat = np.column_stack([-v.latch_mat[:, 2], -v.latch_mat[:, 0], v.latch_mat[:, 1]])
+    if tilt:
+        mat = Rotation.from_rotvec(tilt * v.latch_mat[:, 0]).as_matrix() @ mat
+    if twist:
+        mat = Rotation.from_rotvec(twist * mat[:, 0]).as_matrix() @ mat
+    return mat
 
 
 def _rotate(point: np.ndarray, mat: np.ndarray, centre: np.ndarray, rotvec: np.ndarray):
@@ -150,7 +190,9 @@ class DoorExpert(ScriptedExpert):
 
     Args:
         params: gains and geometry; defaults are deterministic.
-        rng: optional generator for small seeded variations of the grasp radius and gain.
+        rng: optional generator for seeded variations of the gain, the grasp radius and the
+            grasp's tilt about the lever and twist about the closing direction
+            (``variation_ranges``).
 
     Attributes:
         approach_offset: optional horizontal offset (2,), metres, of the pre-grasp point:
@@ -158,15 +200,20 @@ class DoorExpert(ScriptedExpert):
             While lining up, the expert first goes to the offset pre-grasp point, then to the
             true one (``None``: straight to it). Spent once reached or once past lining up;
             ``reset`` re-arms it.
+        variation_ranges: the ranges of ``vary``'s grasp radius, tilt and twist draws.
     """
 
     params_class = DoorExpertParams
     approach_offset: np.ndarray | None = None
+    variation_ranges = DoorVariation()
 
     def vary(self, rng: np.random.Generator) -> None:
-        """Position gain x U(0.8, 1.25), then the grasp radius + U(-1, 1) cm."""
+        """Position gain x U(0.8, 1.25), then the grasp radius, tilt and twist (this order)."""
         super().vary(rng)
-        self.params.grip_radius += rng.uniform(-0.01, 0.01)
+        r = self.variation_ranges
+        self.params.grip_radius += rng.uniform(*r.grip_radius)
+        self.params.tilt = float(rng.uniform(*r.tilt))
+        self.params.twist = float(rng.uniform(*r.twist))
 
     def reset(self) -> None:
         """Forget the short-term memory; re-arm the approach offset."""
@@ -192,7 +239,7 @@ class DoorExpert(ScriptedExpert):
             self._closing = False
             return self._turn_or_pull(v)
         if v.grasped:
-            return "squeeze", v.eef.copy(), _grip_mat(v), CLOSE
+            return "squeeze", v.eef.copy(), _grip_mat(v, p.tilt, p.twist), CLOSE
         return self._approach(v)
 
     def _turn_or_pull(self, v: _View) -> Target:
@@ -200,7 +247,7 @@ class DoorExpert(ScriptedExpert):
         axis = p.turn_sign * v.latch_mat[:, 1]  # latch joint axis, signed as the turn
         done = p.turn_sign * v.lever_turn
         turn = p.turn_step if done < p.unlatch else np.clip(p.hold_turn - done, 0.0, 0.1)
-        target, mat = _rotate(v.eef, _grip_mat(v), v.latch, turn * axis)
+        target, mat = _rotate(v.eef, _grip_mat(v, p.tilt, p.twist), v.latch, turn * axis)
         if done < p.unlatch and v.door_angle < 0.05:
             return "turn", target, mat, CLOSE
         target, mat = _rotate(target, mat, v.hinge_anchor, p.pull_step * v.hinge_axis)
@@ -208,7 +255,7 @@ class DoorExpert(ScriptedExpert):
 
     def _approach(self, v: _View) -> Target:
         p = self.params
-        mat = _grip_mat(v)
+        mat = _grip_mat(v, p.tilt, p.twist)
         approach = mat[:, 2]
         grasp_at = _grasp_point(v, p.grip_radius)
         err = v.eef - grasp_at

@@ -27,8 +27,8 @@ attribute are simply not offset.
 Defaults: ``default_variation(task)``: the task plugin's ``Task.variation``, else
 ``DEFAULT_VARIATION`` (door: without the heading change), measured in experiments/experts.md.
 The experts' own ``vary`` adds task-specific draws there (pick_place_can: a hand heading per
-stage and a carry waypoint; door: a tilt of the lever grasp), so that same-phase demo states
-spread well beyond the audit's smallest perturbation. ``demo_variation_on(task, flag)``:
+stage and a carry waypoint; door: a tilt and a twist of the lever grasp), so that same-phase
+demo states spread well beyond the audit's smallest perturbation. ``demo_variation_on(task, flag)``:
 whether a run's scripted demos are varied (``demos.variation``; unset: on for the tasks in
 ``VARIED_BY_DEFAULT``).
 """

@@ -247,3 +247,115 @@ def test_pick_place_can_rng_goal_moves_towards_the_robot_only():
     for seed in range(20):
         shift = make_expert("pick_place_can", rng=np.random.default_rng(seed)).params.goal_shift
         assert all(d - 0.01 <= s <= d for s, d in zip(shift, default, strict=True))
+
+
+@pytest.mark.parametrize("task", ["pick_place_can", "door"])
+def test_task_variation_is_seeded_and_differs_across_seeds(task):
+    """The experts' own draws (heading / waypoint / tilt) repeat per seed, differ across them."""
+    fields = {
+        "pick_place_can": ("yaws", "carry_via", "carry_tilt"),
+        "door": ("tilt", "twist"),
+    }[task]
+
+    def drawn(seed: int):
+        params = make_varied_expert(task, seed).expert.params
+        return [np.asarray(getattr(params, f), dtype=float) for f in fields]
+
+    defaults = [np.asarray(getattr(make_expert(task).params, f) or 0.0) for f in fields]
+    assert all(not np.any(d) for d in defaults)  # the default expert is not varied
+    for seed in (0, 1, 2):
+        for a, b in zip(drawn(seed), drawn(seed), strict=True):
+            np.testing.assert_array_equal(a, b)
+    for a, b in zip(drawn(0), drawn(1), strict=True):
+        assert not np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("task", ["pick_place_can", "door"])
+def test_task_variation_rollouts_repeat_bitwise_and_differ_across_seeds(task):
+    env = make_env(task)
+    try:
+        a1, s1, p1, _ = rollout(env, make_varied_expert(task, 4), seed=6, steps=60)
+        a2, s2, p2, _ = rollout(env, make_varied_expert(task, 4), seed=6, steps=60)
+        np.testing.assert_array_equal(a1, a2)
+        np.testing.assert_array_equal(s1, s2)
+        assert p1 == p2
+        _, s3, _, _ = rollout(env, make_varied_expert(task, 5), seed=6, steps=60)
+        assert np.abs(s3 - s1).max() > 0.05
+    finally:
+        env.close()
+
+
+def test_pick_place_can_varied_heading_follows_the_stage():
+    env = make_env("pick_place_can")
+    try:
+        expert = make_varied_expert("pick_place_can", 0)
+        inner = expert.expert
+        env.reset(0)
+        expert.reset()
+        seen = {}
+        for _ in range(env.horizon):
+            action = expert.action(env)
+            if expert.phase in ("carry_via", "descend") and expert.phase not in seen:
+                seen[expert.phase] = inner._base_heading
+            env.step(action)
+            if env.success():
+                break
+        assert env.success() and set(seen) == {"carry_via", "descend"}
+        base = seen["descend"]
+        assert base is not None and abs(base - round(base / (np.pi / 2)) * np.pi / 2) < 1e-9
+        stage_of = {"descend": 0, "carry_via": 1, "lower": 2}
+        mats = {p: inner._varied_mat(p, env.eef_mat()) for p in stage_of}
+        for phase, stage in stage_of.items():
+            if phase != "carry_via":  # the carry's frame is also tilted
+                assert heading(mats[phase]) == pytest.approx(
+                    wrap_angle(base + inner.params.yaws[stage])
+                )
+    finally:
+        env.close()
+
+
+def wrap_angle(a: float) -> float:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_door_tilt_turns_the_grasp_about_the_lever():
+    from crest_train.tasks import door
+
+    env = make_env("door")
+    try:
+        env.reset(0)
+        v = door._view(env)
+        flat, tilted = door._grip_mat(v), door._grip_mat(v, 0.3)
+        lever = v.latch_mat[:, 0]
+        np.testing.assert_allclose(tilted.T @ tilted, np.eye(3), atol=1e-12)
+        assert float(flat[:, 2] @ tilted[:, 2]) == pytest.approx(np.cos(0.3))
+        assert abs(float(tilted[:, 0] @ lever)) < 1e-12  # the fingers still close across it
+        np.testing.assert_array_equal(door._grip_mat(v, 0.0), flat)
+        twisted = door._grip_mat(v, 0.0, 0.5)  # about the closing direction: pads stay flat
+        np.testing.assert_allclose(twisted[:, 0], flat[:, 0], atol=1e-12)
+        assert float(flat[:, 2] @ twisted[:, 2]) == pytest.approx(np.cos(0.5))
+        np.testing.assert_array_equal(door._grip_mat(v, 0.0, 0.0), flat)
+    finally:
+        env.close()
+
+
+def test_door_variation_ranges_keep_the_tilt_small():
+    """Tilted grasps slip off the box bar (20/70 seeds failed at +-0.3 rad); the twist is wide."""
+    from crest_train.tasks.door import DoorExpert
+
+    r = DoorExpert.variation_ranges
+    assert max(abs(x) for x in r.tilt) <= 0.2
+    assert max(abs(x) for x in r.twist) >= 0.5
+    for seed in range(10):
+        params = make_varied_expert("door", seed).expert.params
+        assert r.tilt[0] <= params.tilt <= r.tilt[1]
+        assert r.twist[0] <= params.twist <= r.twist[1]
+
+
+def test_demo_variation_on_defaults_per_task():
+    from crest_train.tasks.variation import VARIED_BY_DEFAULT, demo_variation_on
+
+    assert {"lift", "stack", "pick_place_can", "door"} == VARIED_BY_DEFAULT
+    assert demo_variation_on("lift", None) and demo_variation_on("door", None)
+    assert not demo_variation_on("libero_object/0", None)
+    assert not demo_variation_on("lift", False) and demo_variation_on("libero_object/0", True)
