@@ -16,6 +16,9 @@ Prints a markdown table per task:
 ``--sampled``: the starts of demo seeds ``0..starts-1`` instead (BDDL placement samplers, the
 starts scripted demos are recorded from; ``LiberoEnv`` ``starts="split"``).
 
+``--varied``: episode ``k`` is run by ``make_varied_expert(task, k)`` (the seeded variation
+``demos.variation=true`` records demo seed ``k`` with) instead of the default expert.
+
 Noise (``--noise``, default 0) is Gaussian, added to the six executed arm action dims, drawn
 from ``default_rng(10_000 + k)``.
 """
@@ -50,12 +53,20 @@ class Episode:
     steps: int
 
 
-def run_episode(env, expert, k: int, noise: float = 0.0, sampled: bool = False) -> Episode:
+def run_episode(
+    env, expert, k: int, noise: float = 0.0, sampled: bool = False, varied: bool = False
+) -> Episode:
     """One episode from official start ``k`` until released success or the env's horizon.
 
-    ``sampled``: from the sampled start of demo seed ``k`` instead.
+    ``sampled``: from the sampled start of demo seed ``k`` instead. ``varied``: ``expert``
+    is replaced by ``make_varied_expert(env.task, k)``.
     """
     from crest_train.envs.libero_env import official_seed
+
+    if varied:
+        from crest_train.tasks.variation import make_varied_expert
+
+        expert = make_varied_expert(env.task, k)
 
     env.reset(k if sampled else official_seed(k))
     expert.reset()
@@ -111,6 +122,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="sampled starts of demo seeds 0..N-1 (the demos' starts) instead of official ones",
     )
+    parser.add_argument(
+        "--varied",
+        action="store_true",
+        help="make_varied_expert(task, k) for episode k (what demos.variation=true records)",
+    )
     args = parser.parse_args(argv)
     rows = []
     t0 = time.perf_counter()
@@ -119,7 +135,10 @@ def main(argv: list[str] | None = None) -> None:
         expert = make_expert(task)
         for noise in args.noise:
             start = time.perf_counter()
-            eps = [run_episode(env, expert, k, noise, args.sampled) for k in range(args.starts)]
+            eps = [
+                run_episode(env, expert, k, noise, args.sampled, args.varied)
+                for k in range(args.starts)
+            ]
             rows.append(row(task, eps, time.perf_counter() - start, noise))
             print(rows[-1], flush=True)
         env.close()

@@ -77,6 +77,10 @@ MAX_GRASP_WIDTH = 0.075
 """Widest side the fingers close across (they open to 8 cm), metres."""
 BASKET_WALL = 0.02
 """Thickness of the basket's walls and floor (its collision boxes), metres."""
+DEMO_NOISE = 0.1
+"""Arm action noise std (action units) of the seeded variation (``LiberoBasketExpert.vary``).
+The noise is in the recorded action. BC official-start success from such varied demos:
+experiments/libero_base.md."""
 
 
 @dataclass(frozen=True)
@@ -220,6 +224,11 @@ class LiberoBasketExpertParams:
             count as equally good (``_grasp``).
         wrist_range: range (+-, radians) kept for the last arm joint when choosing which way
             to turn the fingers (the Panda's is +-2.9).
+        action_noise: standard deviation (action units: 1.0 = 0.05 m of position goal, 0.5
+            rad of orientation goal) of Gaussian noise added to the six arm dims of every
+            action, clipped to [-1, 1]; the noisy action is what the expert returns, so a
+            demo records what was executed and replays exactly. 0 (the default): none.
+        demo_noise: the ``action_noise`` that the seeded variation (``vary``) sets.
     """
 
     pos_gain: float = 15.0
@@ -235,6 +244,8 @@ class LiberoBasketExpertParams:
     yaw_tol: float = 0.2
     grasp_clearance: float = 0.02
     wrist_range: float = 2.5
+    action_noise: float = 0.0
+    demo_noise: float = DEMO_NOISE
 
 
 @dataclass
@@ -255,28 +266,53 @@ class LiberoBasketExpert(ScriptedExpert):
     Args:
         params: gains and geometry; defaults are deterministic.
         rng: optional generator for small seeded variations of the hover height, the
-            position gain and the grasp depth.
+            position gain and the grasp depth, and for seeded arm action noise
+            (``params.demo_noise``; ``vary``).
     """
 
     params_class = LiberoBasketExpertParams
+    noise_seed: int = 0
+    """Seed of the action-noise stream (``vary`` draws it; restarted by every ``reset``)."""
 
     def vary(self, rng: np.random.Generator) -> None:
-        """Position gain and hover height x U(0.8, 1.25), grasp depth x U(0.8, 1.2)."""
+        """Gains, heights and arm action noise, from ``rng``.
+
+        Position gain and hover height x U(0.8, 1.25), grasp depth x U(0.8, 1.2), then arm
+        action noise of std ``params.demo_noise`` from a stream seeded by one more draw.
+        """
         super().vary(rng)
         self.params.grasp.hover *= rng.uniform(0.8, 1.25)
         self.params.grasp_depth *= rng.uniform(0.8, 1.2)
+        self.params.action_noise = self.params.demo_noise
+        self.noise_seed = int(rng.integers(2**63))
 
     def setup(self) -> None:
         """No scene read yet (``_read_scene`` at the first action)."""
         self._scene: _Scene | None = None
 
     def reset(self) -> None:
-        """Forget the short-term memory (call at episode start or when taking over)."""
+        """Forget the short-term memory (call at episode start or when taking over).
+
+        The action-noise stream restarts: the same state sequence gets the same noise.
+        """
         super().reset()
         self._planners: dict[str, GraspPlanner] = {}
         self._grasp_keys: dict[str, tuple] = {}
         self._releasing = False
         self.target: str | None = None
+        self._noise = np.random.default_rng(self.noise_seed)
+
+    def action(self, env) -> np.ndarray:
+        """The servo action (7,) in [-1, 1], its arm dims plus ``params.action_noise`` noise.
+
+        Args:
+            env: a ``LiberoEnv`` of a basket task; its sim state is read, never changed.
+        """
+        action = super().action(env)
+        std = self.params.action_noise
+        if std > 0:
+            action[:6] = np.clip(action[:6] + self._noise.normal(0.0, std, 6), -1.0, 1.0)
+        return action
 
     # ------------------------------------------------------------------ scene
     def _read_scene(self, env) -> _Scene:
