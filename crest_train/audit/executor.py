@@ -284,6 +284,10 @@ class _PoolBase:
         """One env id per worker (its first env): where ``pool_map`` runs its items."""
         return [ids[0] for ids in self.layout]
 
+    def map(self, fn: Callable, items: Sequence[Any], chunk: int = 1) -> list:
+        """:func:`pool_map` on this pool (for callers below the audit layer)."""
+        return pool_map(self, fn, items, chunk)
+
     def _submit(self, w: int, fn: Callable, args: Sequence[Any]) -> None:
         """Start ``fn(env, slot, arg)`` for each of ``args`` on worker ``w``'s first env.
 
@@ -360,6 +364,10 @@ class InProcessEnvs(LocalEnvs):
     def heads(self) -> list[int]:
         """``[0]``: ``pool_map`` runs every item on the first env."""
         return [0]
+
+    def map(self, fn: Callable, items: Sequence[Any], chunk: int = 1) -> list:
+        """:func:`pool_map` on these envs (for callers below the audit layer)."""
+        return pool_map(self, fn, items, chunk)
 
     def close(self) -> None:
         """Close the envs if this object owns them."""

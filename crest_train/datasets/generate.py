@@ -113,7 +113,7 @@ def generate_demos(
 
 
 def _record_seed(env: SimEnv, slot: dict, item: tuple) -> Demo | None:
-    """One seed's episode beside an env (``pool_map``): ``item = (expert, factory, seed)``."""
+    """One seed's episode beside an env (``pool.map``): ``item = (expert, factory, seed)``."""
     expert, expert_for_seed, seed = item
     who = expert_for_seed(seed) if expert_for_seed is not None else expert
     return record_expert_demo(env, who, seed, "demo")
@@ -122,8 +122,6 @@ def _record_seed(env: SimEnv, slot: dict, item: tuple) -> Demo | None:
 def _generate_on(pool, expert, n, seed, max_attempts_factor, progress, expert_for_seed):
     """:func:`generate_demos` on an env pool: as many seeds per round as demos are missing."""
     from dataclasses import replace
-
-    from crest_train.audit.executor import pool_map
 
     width = len(pool.heads())
     demos: list[Demo] = []
@@ -135,7 +133,7 @@ def _generate_on(pool, expert, n, seed, max_attempts_factor, progress, expert_fo
         seeds = range(s, min(s + max(width, n - len(demos)), last))
         items = [(expert, expert_for_seed, k) for k in seeds]
         chunk = -(-len(items) // width)  # one round: every worker records its share in order
-        for k, demo in zip(seeds, pool_map(pool, _record_seed, items, chunk), strict=True):
+        for k, demo in zip(seeds, pool.map(_record_seed, items, chunk), strict=True):
             s = k + 1
             if demo is not None:
                 demos.append(replace(demo, name=f"demo_{len(demos)}"))
