@@ -87,10 +87,9 @@ def generate_demos(
     ``expert_for_seed(s)``, when given, builds the expert for seed ``s`` (seeded per-demo
     variations); otherwise ``expert`` records every demo. With ``pool`` (an env pool whose
     envs ``make_env`` would build: the same observations) the episodes run in its workers,
-    as many seeds per round as demos are missing, with
-    the same demos: each is a function of its seed alone (``env.reset(seed)``, the expert
-    reset), and the successes are kept in seed order; ``expert`` and ``expert_for_seed``
-    must then pickle.
+    as many seeds per round as demos are missing, with the same demos: each is a function of
+    its seed alone (``env.reset(seed)``, the expert reset), and the successes are kept in
+    seed order; ``expert`` and ``expert_for_seed`` must then pickle.
     """
     if pool is not None:
         return _generate_on(pool, expert, n, seed, max_attempts_factor, progress, expert_for_seed)
